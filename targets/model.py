@@ -21,6 +21,12 @@ Departures from the paper, all deliberate:
 - DropPath takes its randomness as an input (`drop_u`, uniform draws per example and per path)
   instead of reading a global RNG, so training is reproducible from a generator and per-sample
   gradients under `vmap` see exactly the masks of the batched computation.
+- The accelerometer's z channel enters the network minus g = 9.80665 m/s^2 (`remove_gravity`, a
+  fixed, data-independent constant, so it costs no privacy). The features are in a gravity-aligned
+  frame, so without it every time step carries a ~9.8 offset that a per-sample LayerNorm turns
+  into the dominant feature: measured on the `default` data, pico with LayerNorm stayed at the
+  predict-zero loss (~1.4) for 4 epochs in every seed tried, and reached 0.19 with the offset removed.
+  The paper's BatchNorm absorbs the offset, which is why the paper does not need this.
 - Small CPU variants (`pico`, `nano`, `micro`) reduce widths, depths and heads for the smoke and
   default profiles; their sizes are printed in the run's table.
 """
@@ -45,6 +51,7 @@ VARIANTS: dict[str, tuple[tuple[int, ...], tuple[int, ...], int]] = {
     "pico": ((16, 32, 48, 64), (1, 1, 1, 1), 4),
 }
 NORMS = ("batch", "layer", "group")
+GRAVITY = 9.80665  # m/s^2, standard gravity
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -54,6 +61,7 @@ class ModelConfig(Config):
     variant: str = "nano"
     norm: str = "layer"
     drop_path: float = 0.1
+    remove_gravity: bool = True
     in_channels: int = 6
     out_dim: int = 2
 
@@ -63,6 +71,8 @@ class ModelConfig(Config):
         require(0.0 <= self.drop_path < 1.0, self, "drop_path", self.drop_path, "must be in [0, 1)")
         require(self.in_channels > 0, self, "in_channels", self.in_channels, "must be > 0")
         require(self.out_dim > 0, self, "out_dim", self.out_dim, "must be > 0")
+        require(not self.remove_gravity or self.in_channels == 6, self, "remove_gravity", self.remove_gravity,
+                "needs the 6-channel gyro-then-accel layout (in_channels=6)")
 
 
 class Norm(nn.Module):
@@ -216,10 +226,16 @@ class ConvXformer(nn.Module):
                 PatchConv(channels[i - 1], c, 2), Norm(cfg.norm, c)))
             self.stages.append(nn.ModuleList(Block(c, heads, cfg.norm, cfg.drop_path) for _ in range(d)))
         self.head = nn.Linear(channels[-1], cfg.out_dim)
+        # subtracted from the input (gravity on accel z, channel 5 of RoNIN's gyro-then-accel layout)
+        offset = torch.zeros(cfg.in_channels, 1)
+        if cfg.remove_gravity and cfg.in_channels == 6:
+            offset[5, 0] = GRAVITY
+        self.register_buffer("input_offset", offset, persistent=False)
         self.n_drop = Block.n_drop * sum(depths)
 
     def features(self, x: torch.Tensor, drop_u: torch.Tensor | None = None) -> torch.Tensor:
         """Penultimate features (B, C4): the input of the linear head (used by analytic GIA)."""
+        x = x - self.input_offset  # (B, 6, T) - (6, 1)
         h = self.stem_norm(self.stem(x.transpose(1, 2)))  # (B, 6, 200) -> (B, 200, 6) -> (B, 50, C1)
         j = 0
         for down, blocks in zip(self.downs, self.stages, strict=True):
