@@ -28,15 +28,17 @@ from attacks.bank import BankConfig, Recipe, compute_signals, train_bank
 from attacks.gia_run import GiaRunConfig, run_gia
 from attacks.mia_run import MiaResult, MiaRunConfig, run_mia
 from attacks.tra import TraConfig, run_game
+from core.arrays import load_arrays, pack, save_arrays, unpack
 from core.cache import Cache, content_key
 from core.config import Config, require
 from core.errors import ConfigError, InputError, TrainingDiverged
 from core.io import atomic_write_text
-from core.results import Row, write_rows
+from core.results import Row, read_rows, write_rows
 from core.seeds import np_rng
 from defenses import DEFENSES
+from reports.check import check, make_baseline, read_baseline, write_baseline
 from reports.plots import write_plots
-from reports.table import write_tables
+from reports.table import build_table, write_tables
 from targets.data.sources import DataConfig, check_source, load_recordings, mean_speed
 from targets.data.splits import SplitConfig, make_splits
 from targets.data.windows import WindowSet, build_windows
@@ -57,6 +59,7 @@ class RunConfig(Config):
     eps: tuple[float, ...] = (1.0,)
     delta: float = 1e-5
     seed: int = 0
+    seeds: int = 1  # repetitions with run seeds seed, seed+1, ...; the data stay those of `seed`
     max_val_windows: int = 4000
     attacks: tuple[str, ...] = ATTACK_FAMILIES
 
@@ -70,6 +73,7 @@ class RunConfig(Config):
         require(0 < self.delta < 1, self, "delta", self.delta, "must be in (0, 1)")
         for a in self.attacks:
             require(a in ATTACK_FAMILIES, self, "attacks", a, f"unknown attack family; choose from {ATTACK_FAMILIES}")
+        require(self.seeds >= 1, self, "seeds", self.seeds, "must be >= 1")
         require(self.max_val_windows >= 1, self, "max_val_windows", self.max_val_windows, "must be >= 1")
 
 
@@ -112,11 +116,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shadows", type=int, metavar="K",
                    help="models in the bank, the target included (K-1 shadow models; default from profile)")
     p.add_argument("--seed", type=int, help="run seed; every other seed is derived from it per purpose")
+    p.add_argument("--seeds", type=int, metavar="N",
+                   help="repeat every row with N run seeds (seed, seed+1, ...); tables show mean and std")
     p.add_argument("--out", type=Path, help="run folder (default runs/<profile>-<config digest>)")
     p.add_argument("--cache", type=Path, default=Path("runs/cache"),
                    help="content-addressed cache of trained models (default runs/cache)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override any config value, e.g. --set train.epochs=3 (repeatable)")
+    p.add_argument("--report-only", type=Path, metavar="DIR",
+                   help="rebuild the tables and plots of the finished run in DIR without training")
+    p.add_argument("--check", type=Path, metavar="BASELINE.json",
+                   help="exit 1 when an attack is stronger than the baseline allows or a proven guarantee "
+                        "is violated (the CI gate)")
+    p.add_argument("--write-baseline", type=Path, metavar="PATH", help="write a baseline for --check from this run")
     p.add_argument("--quiet", action="store_true", help="no progress bars, no table on stdout")
     p.add_argument("--verbose", action="store_true", help="log progress at INFO level")
     return p
@@ -150,6 +162,8 @@ def load_config(args: argparse.Namespace) -> AuditConfig:
         run["delta"] = args.delta
     if args.seed is not None:
         run["seed"] = args.seed
+    if args.seeds is not None:
+        run["seeds"] = args.seeds
     if args.data:
         data.setdefault("data", {})["source"] = args.data
     if args.attacks:
@@ -159,10 +173,18 @@ def load_config(args: argparse.Namespace) -> AuditConfig:
     return AuditConfig.from_dict(data).with_overrides(args.overrides)
 
 
-def recipe_of(cfg: AuditConfig, name: str, eps: float | None) -> Recipe:
+def recipe_of(cfg: AuditConfig, name: str, eps: float | None, seed: int) -> Recipe:
     return Recipe(model_cfg=cfg.model, train_cfg=cfg.train, defense=name,
-                  defense_settings=cfg.defense_config(name).to_dict(), eps=eps, delta=cfg.run.delta,
-                  seed=cfg.run.seed)
+                  defense_settings=cfg.defense_config(name).to_dict(), eps=eps, delta=cfg.run.delta, seed=seed)
+
+
+def job_key(cfg: AuditConfig, name: str, eps: float | None, seed: int) -> str:
+    """Everything that determines one row's numbers: not the other rows' defenses, eps or seeds."""
+    d = cfg.to_dict()
+    d.pop("profile")
+    d["run"] = {k: v for k, v in d["run"].items() if k not in ("defenses", "eps", "seeds", "seed")}
+    d["defense_settings"] = cfg.defense_config(name).to_dict()
+    return content_key([d, name, eps, seed])
 
 
 def mia_rows(result: MiaResult, row) -> list[Row]:
@@ -174,19 +196,33 @@ def mia_rows(result: MiaResult, row) -> list[Row]:
     return out
 
 
-def run_defense(cfg: AuditConfig, name: str, eps: float | None, windows: WindowSet, *,
+def run_job(cfg: AuditConfig, name: str, eps: float | None, seed: int, windows: WindowSet, *,
+            cache: Cache, progress: bool) -> tuple[list[Row], dict[str, Any]]:
+    """One row's rows and plot arrays, from the cache when this exact job has finished before."""
+    key = job_key(cfg, name, eps, seed)
+    done = cache.load_state("job", key)
+    if done is not None:
+        rows, arrays = [Row(**r) for r in done["rows"]], unpack(done["arrays"])
+    else:
+        rows, arrays = run_defense(cfg, name, eps, seed, windows, cache=cache, progress=progress)
+        cache.save_state("job", key, {"rows": [r.to_dict() for r in rows], "arrays": pack(arrays)})
+    flag = Row(defense=name, eps_target=eps, seed=seed, component="run", metric="job_from_cache",
+               value=float(done is not None))
+    return rows + [flag], arrays
+
+
+def run_defense(cfg: AuditConfig, name: str, eps: float | None, seed: int, windows: WindowSet, *,
                 cache: Cache, progress: bool) -> tuple[list[Row], dict[str, Any]]:
-    """Train the bank under one (defense, eps), measure utility and run the attacks.
+    """Train the bank under one (defense, eps) with run seed `seed`, measure utility, run the attacks.
 
     Returns the result rows and the arrays the plots need (ROC curves, sample trajectories).
     """
     start = time.perf_counter()
-    seed = cfg.run.seed
     splits = make_splits(windows.recordings, n_models=cfg.bank.n_models, cfg=cfg.split,
                          rng=np_rng(seed, "splits"))
     val_idx = windows.windows_of(splits.val)
     val_idx = val_idx[:: max(1, len(val_idx) // cfg.run.max_val_windows)]
-    recipe = recipe_of(cfg, name, eps)
+    recipe = recipe_of(cfg, name, eps, seed)
     models = train_bank(recipe, windows, splits, val_idx, cfg=cfg.bank, cache=cache, progress=progress)
     target, train_idx = models[0], windows.windows_of(splits.members(0))
     utility = evaluate_utility(target.model, windows, splits.test,
@@ -199,7 +235,7 @@ def run_defense(cfg: AuditConfig, name: str, eps: float | None, windows: WindowS
     rows += [row("guarantee", k, getattr(g, k)) for k in ("kind", "epsilon", "delta", "privacy_unit",
                                                            "accountant", "sampler")]
     rows.append(row("guarantee", "per_step_epsilon", target.defense.per_step_claim()))
-    arrays: dict[str, Any] = {}
+    arrays: dict[str, Any] = {"trajectory": utility["example"]}
     if "mia" in cfg.run.attacks:
         bank_key = content_key([recipe.key(), splits.keep.tolist()])
         signals = compute_signals(models, windows, splits, cache=cache, key=bank_key)
@@ -258,13 +294,68 @@ def _terminate(signum: int, frame: object) -> None:
     raise KeyboardInterrupt  # SIGTERM unwinds like Ctrl-C: worker pools are shut down, caches stay valid
 
 
+def load_baseline(args: argparse.Namespace, cfg: AuditConfig) -> dict[str, Any] | None:
+    """The --check baseline, read before any work so that a bad file fails fast (exit 2)."""
+    if args.check is None:
+        return None
+    baseline = read_baseline(args.check)
+    if baseline.get("profile") != cfg.profile:
+        raise InputError(f"--check {args.check}: the baseline is for profile {baseline.get('profile')!r}, "
+                         f"this run is {cfg.profile!r}; compare like with like")
+    if baseline.get("config_digest") != cfg.digest():
+        log.warning("baseline %s was written from a different config (%s, this run %s); comparing anyway",
+                    args.check, baseline.get("config_digest"), cfg.digest())
+    return baseline
+
+
+def read_run(run_dir: Path) -> tuple[AuditConfig, list[Row], dict[tuple[str, float | None], dict[str, Any]]]:
+    """A finished run folder's config, rows and plot arrays (for --report-only)."""
+    try:
+        cfg = AuditConfig.from_dict(json.loads((run_dir / "config.json").read_text(encoding="utf-8")))
+        rows = read_rows(run_dir / "results.jsonl")
+    except FileNotFoundError as exc:
+        raise InputError(f"--report-only {run_dir}: {Path(exc.filename).name} missing; "
+                         "give the folder of a finished run") from exc
+    except (json.JSONDecodeError, TypeError) as exc:
+        raise InputError(f"--report-only {run_dir}: malformed config.json or results.jsonl ({exc})") from exc
+    arrays = load_arrays(run_dir / "arrays.pt") if (run_dir / "arrays.pt").exists() else {}
+    return cfg, rows, arrays
+
+
+def finish(rows: list[Row], arrays: dict[tuple[str, float | None], dict[str, Any]], out: Path,
+           cfg: AuditConfig, args: argparse.Namespace, baseline: dict[str, Any] | None) -> int:
+    """Tables, plots, the baseline and the gate, shared by a run and --report-only; the exit code."""
+    md = write_tables(rows, out)
+    write_plots(rows, arrays, out)
+    table = build_table(rows)
+    if args.write_baseline:
+        write_baseline(args.write_baseline, make_baseline(table, profile=cfg.profile, config_digest=cfg.digest()))
+    if not args.quiet:
+        print(md, end="")
+        print(f"results in {out}")
+    if baseline is None:
+        return 0
+    result = check(table, baseline)
+    for line in result.failures:
+        print(f"check: {line}", file=sys.stderr)
+    if result.failures:
+        print(f"check FAILED against {args.check}: {len(result.failures)} regression(s)", file=sys.stderr)
+        return 1
+    print(f"check passed against {args.check}: {result.compared} numbers within tolerance, no verdict regressed")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     progress = not args.quiet and sys.stderr.isatty()
     try:
+        if args.report_only is not None:
+            cfg, rows, arrays = read_run(args.report_only)
+            return finish(rows, arrays, args.report_only, cfg, args, load_baseline(args, cfg))
         cfg = load_config(args)
+        baseline = load_baseline(args, cfg)
         check_source(cfg.data)
         recordings = load_recordings(cfg.data, seed=cfg.run.seed)
         windows = build_windows(recordings, stride=cfg.data.stride)
@@ -279,8 +370,10 @@ def main(argv: list[str] | None = None) -> int:
     arrays: dict[tuple[str, float | None], dict[str, Any]] = {}
     try:
         for name, eps in jobs(cfg):
-            new_rows, arrays[(name, eps)] = run_defense(cfg, name, eps, windows, cache=cache, progress=progress)
-            rows += new_rows
+            for seed in range(cfg.run.seed, cfg.run.seed + cfg.run.seeds):
+                new_rows, new_arrays = run_job(cfg, name, eps, seed, windows, cache=cache, progress=progress)
+                rows += new_rows
+                arrays.setdefault((name, eps), new_arrays)  # plots show the first seed
     except (InputError, TrainingDiverged) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -289,12 +382,8 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 130
     write_rows(out / "results.jsonl", rows)
-    md = write_tables(rows, out)
-    write_plots(rows, arrays, out)
-    if not args.quiet:
-        print(md, end="")
-        print(f"results in {out}")
-    return 0
+    save_arrays(out / "arrays.pt", arrays)
+    return finish(rows, arrays, out, cfg, args, baseline)
 
 
 if __name__ == "__main__":

@@ -124,8 +124,10 @@ def train_bank(recipe: Recipe, windows: WindowSet, splits: Splits, val_idx: np.n
                 for _ in tqdm(done, total=len(missing), desc=f"models [{recipe.defense}]", disable=not progress):
                     pass
         # Sequential, or loading what the workers cached: the same function, the same keys.
-        return [have[i] or _train_one(recipe, windows, splits, val_idx, i, work_cache, progress)
-                for i in range(k)]
+        models = [have[i] or _train_one(recipe, windows, splits, val_idx, i, work_cache, progress)
+                  for i in range(k)]
+    # `from_cache` says whether the model existed before this call, not how the parent got it
+    return [dataclasses.replace(m, from_cache=have[i] is not None) for i, m in enumerate(models)]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

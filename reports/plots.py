@@ -1,7 +1,8 @@
 """PNG plots of a run (DESIGN.md section 7), drawn from numbers the attacks already computed.
 
 `write_plots(rows, arrays, out_dir)`: ROC curves per defense (log-log), ATE versus eps, claimed versus
-audited eps, a reconstructed window against its truth, a recovered trajectory segment with its gaps.
+audited eps, a sample held-out trajectory (truth versus prediction), a reconstructed window against
+its truth, a recovered trajectory segment with its gaps.
 `arrays[(defense, eps)]` holds the curves and examples of one row; `rows` are the results rows.
 """
 from __future__ import annotations
@@ -82,6 +83,21 @@ def segment_plot(label: str, example: dict[str, Any], path: Path) -> None:
     _save(fig, path)
 
 
+def trajectory_plot(label: str, example: dict[str, Any], path: Path) -> None:
+    fig, ax = plt.subplots(figsize=(6, 6))
+    truth = np.asarray(example["truth"])
+    ax.plot(truth[:, 0], truth[:, 1], "k-", label="ground truth")
+    for name, style in (("model", "-"), ("naive", ":")):
+        if name in example:
+            pos = np.asarray(example[name])
+            ax.plot(pos[:, 0], pos[:, 1], style, label="prediction" if name == "model" else "naive baseline")
+    ax.scatter(truth[:1, 0], truth[:1, 1], c="k", s=20, zorder=3)
+    ax.set(aspect="equal", xlabel="x (m)", ylabel="y (m)",
+           title=f"{label}: held-out recording {example.get('recording', '')}")
+    ax.legend(fontsize=8)
+    _save(fig, path)
+
+
 def _values(rows: list[Row], component: str, metric: str) -> dict[tuple[str, Any], float]:
     out: dict[tuple[str, Any], list[float]] = defaultdict(list)
     for r in rows:
@@ -137,6 +153,8 @@ def write_plots(rows: list[Row], arrays: dict[tuple[str, Any], dict[str, Any]], 
             save_roc(arr["roc"], out_dir / f"roc-{stem}.npz")
         if "gia_example" in arr:
             window_plot(_label(key), arr["gia_example"], out_dir / f"gia-{stem}.png")
+        if arr.get("trajectory"):
+            trajectory_plot(_label(key), arr["trajectory"], out_dir / f"trajectory-{stem}.png")
         if "tra_example" in arr and arr["tra_example"]:
             segment_plot(_label(key), arr["tra_example"], out_dir / f"tra-{stem}.png")
     eps_plots(rows, out_dir)

@@ -104,16 +104,26 @@ def to_csv(table: list[dict[str, Cell]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-SUMMARY = ["defense", "eps_target", "guarantee", "eps_claimed", "verdict_step", "mia_success",
+SUMMARY = ["defense", "eps_target", "guarantee", "eps_claimed", "eps_lb_step", "verdict_step", "mia_success",
            "mia_auc", "gia_similarity", "tra_success", "ate", "ate_naive", "rte", "vel_rmse", "model"]
+NO_STD = {"eps_target", "eps_claimed", "wall_s"}  # settings, not measurements: no spread shown
 PAPER_COLS = {"mia_success", "gia_similarity", "tra_success", "ate"}
+
+
+def _cell(row: dict[str, Cell], col: str) -> str:
+    """A summary cell: the mean, with "± std" when the row has several seeds."""
+    text = _fmt(row.get(col), col, percent=True)
+    std = row.get(col + "_std")
+    if isinstance(std, float) and isinstance(row.get(col), float) and col not in NO_STD:
+        text += " ± " + _fmt(std, col, percent=True)
+    return text
 
 
 def _summary_rows(table: list[dict[str, Cell]]) -> list[list[str]]:
     """Our rows, each followed by the paper's published row for the same configuration."""
     out = []
     for row in table:
-        out.append([_fmt(row.get(c), c, percent=True) for c in SUMMARY])
+        out.append([_cell(row, c) for c in SUMMARY])
         paper = PAPER_ROWS.get(str(row["defense"]))
         if paper is not None and row["eps_target"] in (PAPER_EPS, None):
             label = f"paper: {PAPER_LABELS[str(row['defense'])]}"
@@ -140,7 +150,7 @@ def to_latex(table: list[dict[str, Cell]]) -> str:
     lines = [r"\begin{tabular}{" + "l" * 3 + "r" * (len(SUMMARY) - 3) + "}", r"\toprule",
              " & ".join(head) + r" \\", r"\midrule"]
     for cells in _summary_rows(table):
-        text = [_tex_escape(c) for c in cells]
+        text = [_tex_escape(c).replace(" ± ", r" $\pm$ ") for c in cells]
         if cells[0].startswith("paper: "):
             text = [r"\textit{" + t + "}" if t else t for t in text]
         lines.append(" & ".join(text) + r" \\")

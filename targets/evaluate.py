@@ -15,6 +15,7 @@ from targets.model import ConvXformer
 from targets.train import predict
 
 METRICS = ("ate", "ate_euclidean", "rte", "vel_rmse", "scale_consistency")
+EXAMPLE_EVERY = 20  # frames between plotted points of the sample trajectory (0.1 s at 200 Hz)
 
 
 def naive_velocities(first_velocity: np.ndarray, n: int, *, speed: float) -> np.ndarray:
@@ -57,4 +58,21 @@ def evaluate_utility(model: ConvXformer, windows: WindowSet, test: np.ndarray, *
     model_rows = per_recording(windows, test, pred, idx)
     naive_rows = per_recording(windows, test, naive, idx)
     return {"model": mean_metrics(model_rows), "naive": mean_metrics(naive_rows),
-            "per_recording": {"model": model_rows, "naive": naive_rows}}
+            "per_recording": {"model": model_rows, "naive": naive_rows},
+            "example": sample_trajectory(windows, int(test[0]), {"model": pred, "naive": naive}, idx)
+            if len(test) else {}}
+
+
+def sample_trajectory(windows: WindowSet, r: int, preds: dict[str, np.ndarray], idx: np.ndarray, *,
+                      every: int = EXAMPLE_EVERY) -> dict[str, object]:
+    """Truth and reconstructed trajectories of recording r, every `every`-th frame, for the plot."""
+    sel = np.flatnonzero(windows.rec[idx] == r)
+    sel = sel[np.argsort(windows.start[idx][sel])]
+    rec = windows.recordings[r]
+    if len(sel) < 2:
+        return {}
+    starts = windows.start[idx[sel]]
+    out: dict[str, object] = {"recording": rec.name, "truth": rec.pos[::every]}
+    for name, pred in preds.items():
+        out[name] = metrics.reconstruct_trajectory(pred[sel], rec.ts, starts, rec.pos[0])[::every]  # (N/every, 2)
+    return out

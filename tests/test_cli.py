@@ -71,15 +71,62 @@ def test_smoke_run_writes_config_first_and_every_table(tmp_path: Path, capsys) -
     lines = (out / "results.jsonl").read_text().splitlines()
     assert all(set(json.loads(x)) >= {"defense", "metric", "value", "component"} for x in lines)
     assert "\\toprule" in (out / "table.tex").read_text()
-    # a second run reuses the cached model and reproduces the numbers exactly
     first = (out / "table.csv").read_text()
-    assert run(tmp_path, "--defense", "none")[0] == 0
-    second = (out / "table.csv").read_text()
-    assert _without_wall(first) == _without_wall(second)
+    # a re-run with a second seed reuses seed 0's finished job, and the table gets mean and std
+    assert run(tmp_path, "--defense", "none", "--seeds", "2")[0] == 0
     reused = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
+    assert {(r["seed"], r["value"]) for r in reused if r["metric"] == "job_from_cache"} == {(0, 1.0), (1, 0.0)}
     n_models = cfg["bank"]["n_models"]
-    assert any(r["metric"] == "models_from_cache" and r["value"] == n_models for r in reused)
-    assert any(r["component"] == "mia.best" and r["metric"] == "attack" for r in reused)
+    assert [r["value"] for r in reused if r["metric"] == "models_from_cache" and r["seed"] == 1] == [0.0]
+    with open(out / "table.csv") as fh:
+        (row,) = list(csv.DictReader(fh))
+    assert row["seeds"] == "2" and float(row["ate_std"]) > 0
+    seed0 = [json.loads(x) for x in lines]
+    assert [r for r in reused if r["seed"] == 0 and r["metric"] != "job_from_cache"] == \
+        [r for r in seed0 if r["metric"] != "job_from_cache"]
+    # without the finished-job cache, the models still come from the model cache: same numbers
+    for f in (tmp_path / "cache" / "job").glob("*.pt"):
+        f.unlink()
+    assert run(tmp_path, "--defense", "none")[0] == 0
+    again = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
+    assert any(r["metric"] == "models_from_cache" and r["value"] == n_models for r in again)
+    assert _without_wall((out / "table.csv").read_text()) == _without_wall(first)
+
+
+def test_report_only_and_the_ci_gate(tmp_path: Path, capsys) -> None:
+    baseline = tmp_path / "baseline.json"
+    code, out = run(tmp_path, "--defense", "none", "--write-baseline", str(baseline))
+    assert code == 0 and json.loads(baseline.read_text())["profile"] == "smoke"
+    tables = {name: (out / name).read_bytes() for name in ("table.csv", "table.tex", "table.md")}
+    for f in [*out.glob("table.*"), *out.glob("*.png")]:
+        f.unlink()
+    assert run_audit.main(["--report-only", str(out), "--quiet"]) == 0  # no training, no data
+    assert {name: (out / name).read_bytes() for name in tables} == tables
+    pngs = {p.name for p in out.glob("*.png")}
+    assert {"roc-none.png", "gia-none.png", "tra-none.png", "trajectory-none.png"} <= pngs
+    capsys.readouterr()
+    # the gate passes on the baseline's own run, whether re-run from the cache or re-reported
+    assert run(tmp_path, "--defense", "none", "--check", str(baseline))[0] == 0
+    assert "check passed" in capsys.readouterr().out
+    # ... and fails on a doctored run whose membership attack is stronger
+    doctored = tmp_path / "doctored"
+    doctored.mkdir()
+    (doctored / "config.json").write_bytes((out / "config.json").read_bytes())
+    rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
+    for r in rows:
+        if r["component"] == "mia.best" and r["metric"] == "auc":
+            r["value"] = min(1.0, r["value"] + 0.25)
+    (doctored / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert run_audit.main(["--report-only", str(doctored), "--quiet", "--check", str(baseline)]) == 1
+    err = capsys.readouterr().err
+    assert "mia_auc" in err and "attack stronger" in err and "check FAILED" in err
+    # a missing baseline, or one for another profile, is bad input
+    assert run_audit.main(["--report-only", str(out), "--quiet", "--check", str(tmp_path / "none.json")]) == 2
+    other = json.loads(baseline.read_text())
+    other["profile"] = "default"
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    assert run_audit.main(["--report-only", str(out), "--quiet", "--check", str(tmp_path / "other.json")]) == 2
+    assert run_audit.main(["--report-only", str(tmp_path / "nowhere"), "--quiet"]) == 2
 
 
 def _without_wall(text: str) -> list[dict]:

@@ -1,0 +1,132 @@
+"""The CI regression gate (DESIGN.md section 8): `--write-baseline PATH` and `--check BASELINE.json`.
+
+A baseline is a JSON file holding, for every table row (defense, eps_target), each attack-strength
+column with a value and an absolute tolerance, plus the audit verdicts:
+
+    {"format": 1, "profile": "smoke", "config_digest": "...", "seeds": 1,
+     "rows": [{"defense": "dpsgd", "eps_target": 1.0, "guarantee": "(eps,delta)-DP",
+               "metrics": {"mia_auc": {"value": 0.52, "tolerance": 0.1}, ...},
+               "verdicts": {"verdict_step": "holds", "verdict_onerun": "holds"}}, ...]}
+
+`check` fails a row when an attack got stronger than `value + tolerance` (every metric here is
+"higher = stronger attack"), when a proven guarantee's verdict is `violated`, when any verdict turns
+from not violated to `violated`, or when the run lacks a row or a number the baseline has (a gate
+that cannot compare must not pass). Tolerances: with one seed, the per-metric defaults below, sized
+from the seed-to-seed spread measured on the `smoke` profile (README, "CI gate"); with several seeds,
+the larger of that default and 3 standard deviations across the seeds. Edit the file to tighten them.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from core.errors import InputError
+from core.io import atomic_write_text
+
+FORMAT = 1
+PROVEN = "(eps,delta)-DP"
+Z_SEEDS = 3.0
+# higher = stronger attack, for every one of these; absolute tolerances (fractions, AUC, epsilon)
+DEFAULT_TOLERANCE: dict[str, float] = {
+    "mia_success": 0.10, "mia_auc": 0.10, "mia_tpr_1pct": 0.15, "mia_tpr_01pct": 0.15,
+    "gia_similarity": 0.15, "gia_success": 0.50, "tra_success": 0.30, "tra_advantage": 0.30,
+    "eps_lb_step": 1.0, "eps_lb_onerun": 1.0,
+}
+VERDICTS = ("verdict_step", "verdict_onerun")
+Cell = float | str | None
+
+
+@dataclasses.dataclass(frozen=True)
+class CheckResult:
+    failures: list[str]
+    compared: int  # numbers compared
+
+    @property
+    def passed(self) -> bool:
+        return not self.failures
+
+
+def _key(defense: Any, eps: Any) -> tuple[str, float | None]:
+    return str(defense), None if eps is None else float(eps)
+
+
+def _label(key: tuple[str, float | None]) -> str:
+    return key[0] if key[1] is None else f"{key[0]} eps={key[1]:g}"
+
+
+def make_baseline(table: list[dict[str, Cell]], *, profile: str, config_digest: str) -> dict[str, Any]:
+    """A baseline from a finished run's table rows (reports.table.build_table)."""
+    rows = []
+    for row in table:
+        metrics = {}
+        for m, floor in DEFAULT_TOLERANCE.items():
+            v = row.get(m)
+            if isinstance(v, int | float) and math.isfinite(v):
+                std = row.get(m + "_std")
+                tol = max(floor, Z_SEEDS * std) if isinstance(std, int | float) and math.isfinite(std) else floor
+                metrics[m] = {"value": float(v), "tolerance": float(tol)}
+        rows.append({"defense": row["defense"], "eps_target": row["eps_target"], "guarantee": row.get("guarantee"),
+                     "metrics": metrics, "verdicts": {v: row.get(v) for v in VERDICTS}})
+    seeds = max([int(r.get("seeds") or 1) for r in table] or [1])
+    return {"format": FORMAT, "profile": profile, "config_digest": config_digest, "seeds": seeds, "rows": rows}
+
+
+def write_baseline(path: str | Path, baseline: dict[str, Any]) -> None:
+    atomic_write_text(path, json.dumps(baseline, indent=2, sort_keys=True) + "\n")
+
+
+def read_baseline(path: str | Path) -> dict[str, Any]:
+    """Parse and validate a baseline file; InputError (exit 2) names what is wrong."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"--check {path}: no such baseline file (write one with --write-baseline {path})")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"--check {path}: not valid JSON ({exc})") from exc
+    if not isinstance(data, dict) or data.get("format") != FORMAT or not isinstance(data.get("rows"), list):
+        raise InputError(f"--check {path}: not a baseline file of format {FORMAT} (expected keys format, rows)")
+    for i, row in enumerate(data["rows"]):
+        if not isinstance(row, dict) or "defense" not in row or not isinstance(row.get("metrics"), dict):
+            raise InputError(f"--check {path}: rows[{i}] needs 'defense', 'eps_target' and 'metrics'")
+        for m, entry in row["metrics"].items():
+            ok = isinstance(entry, dict) and all(isinstance(entry.get(k), int | float) for k in ("value", "tolerance"))
+            if not ok or entry["tolerance"] < 0:
+                raise InputError(f"--check {path}: rows[{i}].metrics.{m} needs a numeric value and a tolerance >= 0")
+    return data
+
+
+def check(table: list[dict[str, Cell]], baseline: dict[str, Any]) -> CheckResult:
+    """Compare a run's table rows with a baseline; every failure is one readable line."""
+    ours = {_key(r["defense"], r["eps_target"]): r for r in table}
+    failures: list[str] = []
+    compared = 0
+    for base in baseline["rows"]:
+        key = _key(base["defense"], base.get("eps_target"))
+        row = ours.get(key)
+        if row is None:
+            failures.append(f"{_label(key)}: row missing from this run (run it, or write a new baseline)")
+            continue
+        for m, entry in sorted(base["metrics"].items()):
+            v = row.get(m)
+            if not isinstance(v, int | float) or not math.isfinite(v):
+                failures.append(f"{_label(key)}: {m} was not measured in this run (baseline {entry['value']:.4g})")
+                continue
+            compared += 1
+            limit = entry["value"] + entry["tolerance"]
+            if v > limit:
+                failures.append(f"{_label(key)}: {m} = {v:.4g} exceeds the baseline {entry['value']:.4g} "
+                                f"+ tolerance {entry['tolerance']:.4g} (attack stronger)")
+        for vname in VERDICTS:
+            now, before = row.get(vname), (base.get("verdicts") or {}).get(vname)
+            if now != "violated":
+                continue
+            if row.get("guarantee") == PROVEN:
+                failures.append(f"{_label(key)}: {vname} is violated for a proven {PROVEN} guarantee "
+                                f"(eps_lb above the accounted epsilon: the implementation leaks)")
+            elif before != "violated":
+                failures.append(f"{_label(key)}: {vname} turned violated (baseline: {before})")
+    return CheckResult(failures=failures, compared=compared)

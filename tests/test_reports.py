@@ -1,0 +1,151 @@
+"""Tables from results.jsonl (golden files), the CI gate's baseline and check, and plot arrays on disk."""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from core.arrays import load_arrays, save_arrays
+from core.errors import InputError
+from core.results import Row, read_rows
+from reports.check import DEFAULT_TOLERANCE, PROVEN, check, make_baseline, read_baseline, write_baseline
+from reports.table import COLUMNS, build_table, to_csv, to_latex, to_markdown, write_tables
+
+GOLDEN = Path(__file__).parent / "golden"
+
+
+def golden_rows() -> list[Row]:
+    return read_rows(GOLDEN / "results.jsonl")
+
+
+def test_golden_results_give_exactly_the_expected_csv_latex_and_markdown() -> None:
+    table = build_table(golden_rows())
+    assert to_csv(table) == (GOLDEN / "table.csv").read_text()
+    assert to_latex(table) == (GOLDEN / "table.tex").read_text()
+    assert to_markdown(table) == (GOLDEN / "table.md").read_text()
+
+
+def test_csv_has_the_design_columns_in_order_and_fractions_in_unit_interval() -> None:
+    lines = to_csv(build_table(golden_rows())).splitlines()
+    header = lines[0].split(",")
+    required = ["defense", "eps_target", "delta", "guarantee", "privacy_unit", "eps_claimed", "eps_lb_onerun",
+                "eps_lb_step", "verdict_onerun", "verdict_step", "mia_success", "mia_auc", "mia_tpr_1pct",
+                "mia_tpr_01pct", "gia_similarity", "gia_success", "tra_success", "tra_advantage", "ate", "rte",
+                "vel_rmse", "seeds", "wall_s"]
+    assert header[:len(required)] == required == COLUMNS[:len(required)]
+    table = build_table(golden_rows())
+    for row in table:
+        for col in ("mia_success", "tra_success", "gia_success", "mia_tpr_1pct"):
+            assert row[col] is None or 0.0 <= row[col] <= 1.0
+
+
+def test_several_seeds_are_averaged_with_a_sample_std() -> None:
+    dpsgd = [r for r in build_table(golden_rows()) if r["defense"] == "dpsgd"][0]
+    assert dpsgd["seeds"] == 2
+    assert dpsgd["mia_success"] == pytest.approx(0.54)
+    assert dpsgd["eps_lb_step_std"] == pytest.approx(abs(0.67 - 0.31) / np.sqrt(2))
+    assert "0.54 ± 0.01414" in to_markdown(build_table(golden_rows()))
+
+
+def test_latex_marks_the_paper_rows_and_escapes() -> None:
+    tex = to_latex(build_table(golden_rows()))
+    assert r"\toprule" in tex and r"\bottomrule" in tex
+    assert r"\textit{paper: Standard DP-SGD}" in tex
+    assert r"eps\_lb\_step" in tex and r"$\pm$" in tex
+    assert "--" in tex.split("gani")[1].split(r"\\")[0]  # TRA did not run for gani: no number invented
+
+
+# --- the CI gate -------------------------------------------------------------------------------
+
+def _baseline() -> dict:
+    return make_baseline(build_table(golden_rows()), profile="smoke", config_digest="abc")
+
+
+def _doctor(rows: list[Row], defense: str, component: str, metric: str, value: object) -> list[Row]:
+    return [dataclasses.replace(r, value=value) if (r.defense, r.component, r.metric) == (defense, component, metric)
+            else r for r in rows]
+
+
+def test_check_passes_on_the_baselines_own_run() -> None:
+    result = check(build_table(golden_rows()), _baseline())
+    assert result.passed, result.failures
+    assert result.compared >= 25
+
+
+def test_check_fails_when_an_attack_gets_stronger_than_the_tolerance() -> None:
+    base = _baseline()
+    tol = DEFAULT_TOLERANCE["mia_auc"]
+    slightly = _doctor(golden_rows(), "gani", "mia.best", "auc", 0.54 + 0.5 * tol)
+    assert check(build_table(slightly), base).passed
+    stronger = _doctor(golden_rows(), "gani", "mia.best", "auc", 0.54 + 1.5 * tol)
+    result = check(build_table(stronger), base)
+    assert not result.passed
+    assert len(result.failures) == 1 and "gani eps=1: mia_auc" in result.failures[0]
+    weaker = _doctor(golden_rows(), "gani", "mia.best", "auc", 0.2)  # weaker attacks never fail the gate
+    assert check(build_table(weaker), base).passed
+
+
+def test_check_fails_when_a_proven_guarantee_is_violated_or_a_verdict_turns() -> None:
+    base = _baseline()
+    broken = _doctor(golden_rows(), "dpsgd", "audit.step", "verdict", "violated")
+    result = check(build_table(broken), base)
+    assert any("proven" in f and PROVEN in f for f in result.failures)
+    # gani's violated verdict is in the baseline: it stays a finding, not a regression
+    assert not any(f.startswith("gani") for f in result.failures)
+    turned = _doctor(golden_rows(), "gani", "audit.onerun", "verdict", "violated")
+    assert any("gani eps=1: verdict_onerun turned violated" in f for f in check(build_table(turned), base).failures)
+
+
+def test_check_fails_when_a_row_or_a_number_is_missing() -> None:
+    base = _baseline()
+    without_none = [r for r in golden_rows() if r.defense != "none"]
+    assert any("none: row missing" in f for f in check(build_table(without_none), base).failures)
+    without_tra = [r for r in golden_rows() if not (r.defense == "none" and r.component == "tra")]
+    assert any("tra_success was not measured" in f for f in check(build_table(without_tra), base).failures)
+
+
+def test_baseline_tolerance_grows_with_the_seed_spread() -> None:
+    base = _baseline()
+    dpsgd = [r for r in base["rows"] if r["defense"] == "dpsgd"][0]["metrics"]
+    spread = 3 * abs(0.67 - 0.31) / np.sqrt(2)
+    assert dpsgd["eps_lb_step"]["tolerance"] == pytest.approx(max(DEFAULT_TOLERANCE["eps_lb_step"], spread))
+    assert dpsgd["mia_auc"]["tolerance"] == pytest.approx(DEFAULT_TOLERANCE["mia_auc"])  # spread 0.04 < floor
+    gani = [r for r in base["rows"] if r["defense"] == "gani"][0]["metrics"]
+    assert "tra_success" not in gani  # not measured: nothing to hold the run to
+
+
+def test_baseline_file_round_trip_and_malformed_files(tmp_path: Path) -> None:
+    path = tmp_path / "baseline.json"
+    write_baseline(path, _baseline())
+    assert read_baseline(path) == json.loads(json.dumps(_baseline()))
+    with pytest.raises(InputError, match="no such baseline"):
+        read_baseline(tmp_path / "missing.json")
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(InputError, match="not valid JSON"):
+        read_baseline(tmp_path / "bad.json")
+    doc = copy.deepcopy(_baseline())
+    doc["rows"][0]["metrics"]["mia_auc"]["tolerance"] = -1
+    (tmp_path / "neg.json").write_text(json.dumps(doc))
+    with pytest.raises(InputError, match="tolerance >= 0"):
+        read_baseline(tmp_path / "neg.json")
+
+
+def test_write_tables_writes_all_three_files(tmp_path: Path) -> None:
+    md = write_tables(golden_rows(), tmp_path)
+    assert md == (GOLDEN / "table.md").read_text()
+    assert (tmp_path / "table.csv").read_text() == (GOLDEN / "table.csv").read_text()
+    assert (tmp_path / "table.tex").read_text() == (GOLDEN / "table.tex").read_text()
+
+
+def test_plot_arrays_round_trip_without_pickled_code(tmp_path: Path) -> None:
+    arrays = {("lira", "window"): (np.linspace(0, 1, 5), np.ones(5, dtype=np.float32)),
+              "example": {"recording": "s00_r1", "truth": np.zeros((3, 2)), "n": np.int64(4)}}
+    save_arrays(tmp_path / "arrays.pt", {("none", None): arrays})
+    back = load_arrays(tmp_path / "arrays.pt")[("none", None)]
+    fpr, tpr = back[("lira", "window")]
+    np.testing.assert_array_equal(fpr, np.linspace(0, 1, 5))
+    assert tpr.dtype == np.float32 and back["example"]["recording"] == "s00_r1" and back["example"]["n"] == 4
