@@ -123,6 +123,8 @@ def train_bank(recipe: Recipe, windows: WindowSet, splits: Splits, val_idx: np.n
                 done = pool.imap_unordered(_work, missing)
                 for _ in tqdm(done, total=len(missing), desc=f"models [{recipe.defense}]", disable=not progress):
                     pass
+                pool.close()  # a clean shutdown on success: terminate() is for interrupts only
+                pool.join()
         # Sequential, or loading what the workers cached: the same function, the same keys.
         models = [have[i] or _train_one(recipe, windows, splits, val_idx, i, work_cache, progress)
                   for i in range(k)]
