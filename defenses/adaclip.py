@@ -25,6 +25,13 @@ Departures / choices:
 - Initial state m = 0, b = 1, s = 1/d (so that b(s) = 1): the first step is exactly DP-SGD with
   clip C. beta1, beta2, h1, h2 defaults are ours (the paper tunes them per task).
 - Sampler, accountant and noise-multiplier options as in `dpsgd`.
+- b is capped at `max_scale` (default 1: per coordinate, never more noise than DP-SGD with clip C).
+  Not in the paper, which trains small models: the variance estimate comes from noised releases, and
+  its clamp at h1 biases it upward by a fraction of the noise variance (b sigma C / B)^2; b grows with
+  the estimate, the noise with b. In d coordinates the loop gains about c d (sigma C / B)^2 per step,
+  which exceeds 1 for ConvXformer-pico (d = 1.7e5, B = 64): b grew 10x in 300 steps on pure noise
+  (tests/test_defenses.py) and the `default` run diverged (ATE 7e6 m). The cap is a function of
+  public state, so the accounting is unchanged; `max_scale: null` restores the paper's rule.
 """
 from __future__ import annotations
 
@@ -51,7 +58,8 @@ from defenses.dpsgd import (
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class AdaClipConfig(Config):
     """clip_norm: C, the norm bound of the transformed per-sample gradient (paper: 1).
-    beta1/beta2: EMA rates of the mean and variance estimates; h1/h2: clamp of the variance.
+    beta1/beta2: EMA rates of the mean and variance estimates; h1/h2: clamp of the variance;
+    max_scale: upper bound on the scale b (None: uncapped, the paper's rule).
     accountant, noise_multiplier, sampler: as in DpSgdConfig.
     """
 
@@ -60,6 +68,7 @@ class AdaClipConfig(Config):
     beta2: float = 0.99
     h1: float = 1e-12
     h2: float = 1e2
+    max_scale: float | None = 1.0
     accountant: str = "rdp"
     noise_multiplier: float | None = None
     sampler: str = "poisson"
@@ -70,6 +79,8 @@ class AdaClipConfig(Config):
         require(0 <= self.beta2 < 1, self, "beta2", self.beta2, "must be in [0, 1)")
         require(self.h1 > 0, self, "h1", self.h1, "must be > 0 (b must stay positive)")
         require(self.h2 >= self.h1, self, "h2", self.h2, f"must be >= h1={self.h1}")
+        require(self.max_scale is None or self.max_scale > 0, self, "max_scale", self.max_scale,
+                "must be > 0 (or null for no cap)")
         require(self.accountant in ACCOUNTANTS, self, "accountant", self.accountant, f"one of {ACCOUNTANTS}")
         require(
             self.noise_multiplier is None or self.noise_multiplier >= 0, self, "noise_multiplier",
@@ -145,6 +156,8 @@ class AdaClip(PoissonGaussianDefense):
         total_sd = sum(float(s.sqrt().sum()) for s in new_var.values())  # sum_j s_j^(1/2)
         self.mean, self.var = new_mean, new_var
         self.scale = {name: s.pow(0.25) * total_sd**0.5 for name, s in new_var.items()}
+        if cfg.max_scale is not None:
+            self.scale = {name: b.clamp(max=cfg.max_scale) for name, b in self.scale.items()}
 
     def state_dict(self) -> dict[str, Any]:
         return {

@@ -242,9 +242,25 @@ def test_adaclip_estimate_update_follows_the_paper() -> None:
         torch.testing.assert_close(ada.var[k], var[k])
     total = sum(float(v.sqrt().sum()) for v in var.values())
     for k in SHAPES:
-        torch.testing.assert_close(ada.scale[k], var[k].pow(0.25) * math.sqrt(total))
+        torch.testing.assert_close(ada.scale[k], (var[k].pow(0.25) * math.sqrt(total)).clamp(max=cfg.max_scale))
     assert ada.guarantee().kind == "(eps,delta)-DP"
     assert ada.per_step_claim() == gaussian_step_epsilon(noise_multiplier=0.8, delta=PLAN.delta)
+
+
+@pytest.mark.parametrize("max_scale", [None, 1.0])
+def test_adaclip_scale_cap_keeps_noise_dominated_estimates_from_diverging(max_scale: float | None) -> None:
+    # d = 2e4 coordinates, B = 64, sigma = 1, tiny true gradients: every variance estimate is noise
+    plan = TrainingPlan(dataset_size=10_000, batch_size=64, steps=1000, eps=None, delta=1e-5)
+    ada = AdaClip(AdaClipConfig(noise_multiplier=1.0, max_scale=max_scale), plan)
+    g = gen(70)
+    for _ in range(300):
+        out = ada.release({"w": 1e-3 * torch.randn(64, 200, 100, generator=g)}, generator=g)
+    dpsgd_noise_sd = 1.0 * 1.0 / 64
+    if max_scale is None:  # the paper's rule: b and the released noise grow geometrically
+        assert float(ada.scale["w"].max()) > 5.0 and float(out["w"].std()) > 5 * dpsgd_noise_sd
+    else:  # capped: never more noise per coordinate than DP-SGD with the same clip and sigma
+        assert float(ada.scale["w"].max()) <= max_scale
+        assert float(out["w"].std()) < 1.1 * dpsgd_noise_sd
 
 
 def test_adaclip_rejects_bad_state_and_config() -> None:
@@ -256,3 +272,5 @@ def test_adaclip_rejects_bad_state_and_config() -> None:
                              "scale": {"w": torch.zeros(2)}})
     with pytest.raises(ConfigError, match="AdaClipConfig.h2"):
         AdaClipConfig(h1=1.0, h2=0.5)
+    with pytest.raises(ConfigError, match="AdaClipConfig.max_scale"):
+        AdaClipConfig(max_scale=0.0)
