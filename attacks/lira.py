@@ -21,6 +21,7 @@ of BaVarIA). (2) No query augmentations (the IMU pipeline has none). (3) An exam
 (online) reference model gets mu_in = mu_out + the median IN-OUT shift over the other examples (and
 symmetrically); offline, an example with no OUT model falls back to the OUT statistics pooled over
 all examples. (4) c is relative to the median OUT loss of the reference models by default.
+(5) Per example, IN and OUT fits use equally many models (`mia_base.balanced_sides`, which says why).
 """
 from __future__ import annotations
 
@@ -29,7 +30,7 @@ import dataclasses
 import numpy as np
 from scipy import stats
 
-from attacks.mia_base import MiaAttack, MiaConfig, Signals
+from attacks.mia_base import MiaAttack, MiaConfig, Signals, balanced_sides
 from core.config import require
 
 _VAR_FLOOR = 1e-12
@@ -122,13 +123,14 @@ class Lira(MiaAttack):
             c = c * med if med > 0 else c
         phi_t = -np.log(loss + c)
         phi = -np.log(refs.loss + c)  # (K, N)
-        mu_out, var_out, n_out = self._fit_side(phi, ~refs.keep)
+        use_in, use_out = balanced_sides(refs.keep)
+        mu_out, var_out, n_out = self._fit_side(phi, use_out)
         if self.config.mode == "offline":
             if (n_out == 0).any():  # no OUT model for these examples: population-level OUT fit
                 mu_out = np.where(n_out == 0, np.median(phi[~refs.keep]), mu_out)
                 var_out = np.where(n_out == 0, np.var(phi[~refs.keep]) + _VAR_FLOOR, var_out)
             return stats.norm.logcdf((phi_t - mu_out) / np.sqrt(var_out))
-        mu_in, var_in, n_in = self._fit_side(phi, refs.keep)
+        mu_in, var_in, n_in = self._fit_side(phi, use_in)
         mu_in, mu_out = _fill_missing(mu_in, mu_out, n_in, n_out)
         return _gauss_logpdf(phi_t, mu_in, var_in) - _gauss_logpdf(phi_t, mu_out, var_out)
 
@@ -156,7 +158,7 @@ class Lira(MiaAttack):
         """Online 2-D LiRA: per-example location, covariance pooled over examples and models."""
         sides = []
         dims = range(r_ref.shape[2])
-        for mask in (keep, ~keep):
+        for mask in balanced_sides(keep):
             n = mask.sum(axis=0)  # (K, N) -> (N,)
             mean = np.stack([masked_stats(r_ref[:, :, d], mask)[1] for d in dims], axis=-1)  # -> (N, D)
             if self.config.location == "median":

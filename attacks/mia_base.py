@@ -8,6 +8,15 @@ shadow / reference models (trained under the same defense, DESIGN.md section 6).
 The base class enforces the threat model structurally: `score` hands a subclass only the target's
 signal rows and a `Signals` object of the reference models, so `keep[t]` is never reachable from an
 attack. Higher score = more likely member.
+
+`balanced_sides(keep)`: per example, the IN and OUT reference models that LiRA and RMIA fit, with
+the larger side cut to the size of the smaller. Why: with a balanced keep matrix (every recording in
+half of the M models) and leave-one-out targets, a member of the target has M/2 - 1 IN references
+and M/2 OUT ones, a non-member the reverse. The side with fewer models has the noisier location
+estimate, so even without any membership signal E[log N(phi; mu_in) - log N(phi; mu_out)] is lower
+for members: measured on `default` dpsgd, recording-level LiRA AUC 0.29 (a spurious anti-signal, the
+recording mean accumulating the bias over its windows). Equal counts make the null distribution of
+the score the same for members and non-members.
 """
 from __future__ import annotations
 
@@ -84,6 +93,20 @@ class Signals:
     def without(self, model: int) -> Signals:
         """All models except `model`."""
         return self.select([m for m in range(self.n_models) if m != model])
+
+
+def balanced_sides(keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(IN mask, OUT mask), each (K, N), with min(n_in, n_out) models per side for every example: the
+    lowest-index models of each side (reference models are exchangeable). An example with no model on
+    one side keeps all models of the other side (the attacks then fall back as documented)."""
+    keep = np.asarray(keep, dtype=bool)
+    n_in = keep.sum(axis=0)  # (K, N) -> (N,)
+    n_out = keep.shape[0] - n_in
+    n = np.minimum(n_in, n_out)
+    n_use = np.where(n > 0, n, np.maximum(n_in, n_out))[None]  # (N,) -> (1, N)
+    rank_in = np.cumsum(keep, axis=0)  # 1-based rank of each IN model among the example's IN models
+    rank_out = np.cumsum(~keep, axis=0)
+    return keep & (rank_in <= n_use), ~keep & (rank_out <= n_use)
 
 
 class MiaAttack(abc.ABC):

@@ -18,7 +18,7 @@ scale of the score, not its ranking (Score is non-decreasing in LR(x, .) for a f
 not need the target's membership labels. Counting uses the strict inequality LR > gamma (gamma = 1
 default, as Privacy Meter; gamma > 1 coarsens the score and ties every example when all ratios lie
 within a factor gamma, as under strong DP). An offline example with no OUT reference uses the mean of
-all references.
+all references. IN and OUT references are balanced per example (`mia_base.balanced_sides`).
 """
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ import dataclasses
 
 import numpy as np
 
-from attacks.mia_base import MiaAttack, MiaConfig, Signals
+from attacks.mia_base import MiaAttack, MiaConfig, Signals, balanced_sides
 from attacks.mia_metrics import auc
 from core.config import require
 
@@ -104,9 +104,11 @@ class Rmia(MiaAttack):
         return float(cfg.a_grid[int(np.argmax(aucs))])
 
     def _ref_means(self, logp_ref: np.ndarray, keep_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """log mean p over all references and over OUT references (all where none is OUT), (N,) each."""
-        log_all, _ = _log_mean_exp(logp_ref, np.ones_like(keep_ref))
-        log_out, n_out = _log_mean_exp(logp_ref, ~keep_ref)
+        """log mean p over all references and over OUT references (all where none is OUT), (N,) each;
+        per example, equally many IN and OUT models (`mia_base.balanced_sides`)."""
+        use_in, use_out = balanced_sides(keep_ref)
+        log_all, _ = _log_mean_exp(logp_ref, use_in | use_out)
+        log_out, n_out = _log_mean_exp(logp_ref, use_out)
         return log_all, np.where(n_out > 0, log_out, log_all)
 
     def _scores_for(

@@ -15,7 +15,7 @@ from scipy import stats
 
 from attacks.lira import Lira, LiraConfig, masked_median
 from attacks.loss import Loss
-from attacks.mia_base import Signals
+from attacks.mia_base import Signals, balanced_sides
 from attacks.mia_eval import evaluate_attack, leave_one_out, shadow_scores
 from attacks.mia_metrics import (
     auc,
@@ -101,9 +101,28 @@ def test_masked_median_matches_loop() -> None:
     np.testing.assert_allclose(masked_median(x, mask), want, equal_nan=True)
 
 
+def slow_sides(keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per example: the first min(n_in, n_out) IN and OUT models (all of one side if the other is empty)."""
+    use_in, use_out = np.zeros_like(keep), np.zeros_like(keep)
+    for j in range(keep.shape[1]):
+        ins, outs = np.flatnonzero(keep[:, j]), np.flatnonzero(~keep[:, j])
+        n = min(len(ins), len(outs)) or max(len(ins), len(outs))
+        use_in[ins[:n], j] = True
+        use_out[outs[:n], j] = True
+    return use_in, use_out
+
+
+def test_balanced_sides_matches_loop() -> None:
+    keep = np.random.default_rng(11).random((9, 400)) < 0.4
+    keep[:, 0], keep[:, 1] = True, False  # one side empty
+    for got, want in zip(balanced_sides(keep), slow_sides(keep), strict=True):
+        np.testing.assert_array_equal(got, want)
+
+
 def slow_lira(sig: Signals, target: int, cfg: LiraConfig) -> np.ndarray:
     refs = [m for m in range(sig.n_models) if m != target]
     loss, keep = sig.loss[refs], sig.keep[refs]
+    use_in, use_out = slow_sides(keep)
     c = cfg.c * np.median(loss[~keep])
     phi, phi_t = -np.log(loss + c), -np.log(sig.loss[target] + c)
 
@@ -123,12 +142,12 @@ def slow_lira(sig: Signals, target: int, cfg: LiraConfig) -> np.ndarray:
                 var.append(pooled)
         return mu, np.array(var), n
 
-    mu_out, var_out, n_out = side(~keep)
+    mu_out, var_out, n_out = side(use_out)
     if cfg.mode == "offline":
         for j in np.flatnonzero(n_out == 0):
             mu_out[j], var_out[j] = np.median(phi[~keep]), np.var(phi[~keep])
         return stats.norm.logcdf(phi_t, mu_out, np.sqrt(var_out))
-    mu_in, var_in, n_in = side(keep)
+    mu_in, var_in, n_in = side(use_in)
     shift = np.median([mu_in[j] - mu_out[j] for j in range(sig.n_examples) if n_in[j] and n_out[j]])
     for j in range(sig.n_examples):
         mu_in[j] = mu_in[j] if n_in[j] else mu_out[j] + shift
@@ -152,7 +171,7 @@ def test_lira_residual_matches_slow_reference() -> None:
     r, keep = sig.resid[refs], sig.keep[refs]
     want = np.zeros(sig.n_examples)
     params = []
-    for mask in (keep, ~keep):
+    for mask in slow_sides(keep):
         seen = [j for j in range(sig.n_examples) if mask[:, j].any()]
         mu = np.full((sig.n_examples, 2), np.nan)
         for j in seen:
@@ -180,12 +199,14 @@ def slow_rmia(sig: Signals, target: int, cfg: RmiaConfig, a: float) -> np.ndarra
     tau2 = np.median(loss[~keep]) if cfg.tau2 is None else cfg.tau2
     p, p_t = np.exp(-loss / (2 * tau2)), np.exp(-sig.loss[target] / (2 * tau2))
     ratio = np.zeros(sig.n_examples)
+    use_in, use_out = slow_sides(keep)
     for j in range(sig.n_examples):
+        used = p[use_in[:, j] | use_out[:, j], j]
         if cfg.mode == "online":
-            px = p[:, j].mean()
+            px = used.mean()
         else:
-            out = p[~keep[:, j], j]
-            px = 0.5 * ((1 + a) * (out.mean() if len(out) else p[:, j].mean()) + (1 - a))
+            out = p[use_out[:, j], j]
+            px = 0.5 * ((1 + a) * (out.mean() if len(out) else used.mean()) + (1 - a))
         ratio[j] = p_t[j] / px
     zs = range(sig.n_examples) if sig.population is None else np.flatnonzero(sig.population)
     return np.array([np.mean([ratio[x] / ratio[z] > cfg.gamma for z in zs]) for x in range(sig.n_examples)])
@@ -237,6 +258,26 @@ def test_no_membership_signal_gives_chance(name: str) -> None:
     r = evaluate_attack(attack, sig, 3, n_pseudo=2)["window"]
     assert abs(r["auc"] - 0.5) < 0.05 and abs(r["success"] - 0.5) < 0.05
     assert r["tpr_at_0.01_fpr"]["tpr"] < 0.05
+
+
+@pytest.mark.parametrize("attack", VARIANTS, ids=IDS)
+def test_balanced_keep_matrix_without_signal_gives_chance_at_recording_level(attack) -> None:
+    # the harness's design: every recording in exactly half of M = 8 models, leave-one-out targets,
+    # recording score = mean over its windows. Unbalanced IN/OUT reference counts made LiRA's score
+    # lower for members here (AUC 0.30-0.35 before mia_base.balanced_sides).
+    rng = np.random.default_rng(21)
+    m, n_rec, per = 8, 160, 25
+    keep_rec = np.zeros((m, n_rec), dtype=bool)
+    for r in range(n_rec):
+        keep_rec[rng.permutation(m)[: m // 2], r] = True
+    keep = np.repeat(keep_rec, per, axis=1)  # (M, R) -> (M, R * per)
+    d = np.exp(0.8 * rng.normal(size=n_rec * per))
+    loss = d * np.exp(0.3 * rng.normal(size=keep.shape))  # no membership effect at all
+    resid = rng.normal(size=(*keep.shape, 2)) * np.sqrt(loss / 2)[..., None]  # (M, N) -> (M, N, 1)
+    sig = Signals(loss=loss, keep=keep, resid=resid)
+    groups = np.arange(n_rec * per) // per
+    r = leave_one_out(attack, sig, [0, 1, 2, 3], groups=groups, n_pseudo=2)["recording"]
+    assert abs(r["auc"] - 0.5) < 0.06, r["auc"]
 
 
 @pytest.mark.parametrize("attack", VARIANTS, ids=IDS)
