@@ -294,6 +294,14 @@ def _terminate(signum: int, frame: object) -> None:
     raise KeyboardInterrupt  # SIGTERM unwinds like Ctrl-C: worker pools are shut down, caches stay valid
 
 
+def gate_digest(cfg: AuditConfig) -> str:
+    """The config a baseline stands for; the number of seeds is not part of it (a 3-seed baseline
+    gates single-seed runs)."""
+    d = cfg.to_dict()
+    d["run"].pop("seeds")
+    return content_key(d)
+
+
 def load_baseline(args: argparse.Namespace, cfg: AuditConfig) -> dict[str, Any] | None:
     """The --check baseline, read before any work so that a bad file fails fast (exit 2)."""
     if args.check is None:
@@ -302,9 +310,9 @@ def load_baseline(args: argparse.Namespace, cfg: AuditConfig) -> dict[str, Any] 
     if baseline.get("profile") != cfg.profile:
         raise InputError(f"--check {args.check}: the baseline is for profile {baseline.get('profile')!r}, "
                          f"this run is {cfg.profile!r}; compare like with like")
-    if baseline.get("config_digest") != cfg.digest():
+    if baseline.get("config_digest") != gate_digest(cfg):
         log.warning("baseline %s was written from a different config (%s, this run %s); comparing anyway",
-                    args.check, baseline.get("config_digest"), cfg.digest())
+                    args.check, baseline.get("config_digest"), gate_digest(cfg))
     return baseline
 
 
@@ -329,7 +337,7 @@ def finish(rows: list[Row], arrays: dict[tuple[str, float | None], dict[str, Any
     write_plots(rows, arrays, out)
     table = build_table(rows)
     if args.write_baseline:
-        write_baseline(args.write_baseline, make_baseline(table, profile=cfg.profile, config_digest=cfg.digest()))
+        write_baseline(args.write_baseline, make_baseline(table, profile=cfg.profile, config_digest=gate_digest(cfg)))
     if not args.quiet:
         print(md, end="")
         print(f"results in {out}")
