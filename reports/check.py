@@ -25,6 +25,7 @@ from typing import Any
 
 from core.errors import InputError
 from core.io import atomic_write_text
+from reports.table import row_label
 
 FORMAT = 1
 PROVEN = "(eps,delta)-DP"
@@ -54,7 +55,7 @@ def _key(defense: Any, eps: Any) -> tuple[str, float | None]:
 
 
 def _label(key: tuple[str, float | None]) -> str:
-    return key[0] if key[1] is None else f"{key[0]} eps={key[1]:g}"
+    return row_label(*key)
 
 
 def make_baseline(table: list[dict[str, Cell]], *, profile: str, config_digest: str) -> dict[str, Any]:

@@ -21,6 +21,7 @@ import seaborn as sns  # noqa: E402
 
 from core.io import atomic_write  # noqa: E402
 from core.results import Row  # noqa: E402
+from reports.table import row_label  # noqa: E402
 
 log = logging.getLogger(__name__)
 CHANNELS = ("gyro x", "gyro y", "gyro z", "acc x", "acc y", "acc z")
@@ -32,7 +33,7 @@ def _save(fig: plt.Figure, path: Path) -> None:
 
 
 def _label(key: tuple[str, Any]) -> str:
-    return key[0] if key[1] is None else f"{key[0]} eps={key[1]:g}"
+    return row_label(*key)
 
 
 def roc_plot(label: str, roc: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]], path: Path) -> None:

@@ -47,6 +47,11 @@ FRACTIONS = {"mia_success", "mia_tpr_1pct", "mia_tpr_01pct", "gia_success", "tra
 Cell = float | str | None
 
 
+def row_label(defense: str, eps: float | None) -> str:
+    """How a (defense, eps_target) row is named in plots and messages: 'gani eps=1', 'none'."""
+    return defense if eps is None else f"{defense} eps={eps:g}"
+
+
 def build_table(rows: list[Row]) -> list[dict[str, Cell]]:
     """One dict per (defense, eps_target), in first-seen order, with the COLUMNS keys."""
     groups: dict[tuple, dict[str, list]] = defaultdict(lambda: defaultdict(list))

@@ -24,13 +24,18 @@ def naive_velocities(first_velocity: np.ndarray, n: int, *, speed: float) -> np.
     return np.tile([speed * np.cos(heading), speed * np.sin(heading)], (n, 1))  # (2,) -> (n, 2)
 
 
+def ordered_windows(windows: WindowSet, idx: np.ndarray, r: int) -> np.ndarray:
+    """Positions in `idx` of recording r's windows, sorted by start frame."""
+    sel = np.flatnonzero(windows.rec[idx] == r)
+    return sel[np.argsort(windows.start[idx][sel])]
+
+
 def per_recording(windows: WindowSet, recordings: np.ndarray, pred: np.ndarray,
                   idx: np.ndarray) -> list[dict[str, float]]:
     """Metrics of each recording given predictions `pred` for windows `idx` (sorted by start)."""
     out = []
     for r in recordings:
-        sel = np.flatnonzero(windows.rec[idx] == r)
-        sel = sel[np.argsort(windows.start[idx][sel])]
+        sel = ordered_windows(windows, idx, r)
         if len(sel) < 2:
             continue
         rec = windows.recordings[r]
@@ -51,10 +56,9 @@ def evaluate_utility(model: ConvXformer, windows: WindowSet, test: np.ndarray, *
     pred = predict(model, windows, idx)
     naive = np.zeros_like(pred)
     for r in test:
-        sel = np.flatnonzero(windows.rec[idx] == r)
+        sel = ordered_windows(windows, idx, r)
         if len(sel):
-            first = sel[np.argmin(windows.start[idx][sel])]
-            naive[sel] = naive_velocities(windows.target[idx[first]], len(sel), speed=train_speed)
+            naive[sel] = naive_velocities(windows.target[idx[sel[0]]], len(sel), speed=train_speed)
     model_rows = per_recording(windows, test, pred, idx)
     naive_rows = per_recording(windows, test, naive, idx)
     return {"model": mean_metrics(model_rows), "naive": mean_metrics(naive_rows),
@@ -66,8 +70,7 @@ def evaluate_utility(model: ConvXformer, windows: WindowSet, test: np.ndarray, *
 def sample_trajectory(windows: WindowSet, r: int, preds: dict[str, np.ndarray], idx: np.ndarray, *,
                       every: int = EXAMPLE_EVERY) -> dict[str, object]:
     """Truth and reconstructed trajectories of recording r, every `every`-th frame, for the plot."""
-    sel = np.flatnonzero(windows.rec[idx] == r)
-    sel = sel[np.argsort(windows.start[idx][sel])]
+    sel = ordered_windows(windows, idx, r)
     rec = windows.recordings[r]
     if len(sel) < 2:
         return {}
