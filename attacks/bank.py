@@ -13,14 +13,17 @@ Workers write their models to the cache and the parent then loads them from it, 
 models are those of a sequential run (up to the order of float reductions, which the thread count
 changes). `bench/shadows.py` measures the gain.
 
-Signals (docs/methods.md section 2.1): the loss and the 2-D residual of every model on every window,
-computed once in eval mode (no augmentation, no DropPath) and cached as arrays `loss[M, N]`,
-`resid[M, N, 2]`.
+Signals (docs/methods.md section 2.1): the loss and the 2-D residual of every model on every window
+of the pool recordings, computed once in eval mode (no augmentation, no DropPath) and cached as
+arrays `loss[M, N]`, `resid[M, N, 2]`; with `n_queries` = A > 1 also the losses on A yaw rotations
+of each window (angles 2 pi a / A, the target velocity rotated alike) `aug_loss[M, N, A]`; and the
+losses on the windows of the held-out test recordings, which no model trained on, `pop_loss[M, Z]`.
 """
 from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import multiprocessing as mp
 import tempfile
 from typing import Any
@@ -38,7 +41,7 @@ from targets.data.splits import Splits
 from targets.data.windows import WindowSet
 from targets.grads import per_example_loss
 from targets.model import ModelConfig
-from targets.train import TrainConfig, TrainedModel, predict, train_model
+from targets.train import TrainConfig, TrainedModel, rotated_predict, train_model
 
 log = logging.getLogger(__name__)
 
@@ -140,31 +143,55 @@ def train_bank(recipe: Recipe, windows: WindowSet, splits: Splits, val_idx: np.n
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class BankSignals:
-    """Per-example signals of every model on windows `idx`: loss (M, N), resid (M, N, 2), keep (M, N)."""
+    """Per-example signals of every model on windows `idx`: loss (M, N), resid (M, N, 2), keep (M, N),
+    optional yaw-query losses aug_loss (M, N, A) and held-out population losses pop_loss (M, Z)."""
 
     idx: np.ndarray  # (N,) window indices
     groups: np.ndarray  # (N,) recording index of each window
     loss: np.ndarray
     resid: np.ndarray
     keep: np.ndarray
+    aug_loss: np.ndarray | None = None
+    pop_loss: np.ndarray | None = None
+
+
+def _losses(models: list[TrainedModel], windows: WindowSet, idx: np.ndarray, yaw: float
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """(loss (M, N), resid (M, N, 2)) of every model on windows `idx` rotated by `yaw`."""
+    preds, target = [], None
+    for m in models:
+        pred, target = rotated_predict(m.model, windows, idx, yaw)
+        preds.append(pred)
+    t = torch.from_numpy(target)
+    resid = np.stack(preds) - target[None]  # (M, N, 2)
+    pred = torch.from_numpy(resid) + t  # (M, N, 2)
+    return per_example_loss(pred, t.expand_as(pred)).numpy(), resid  # (M, N, 2) -> (M, N)
 
 
 def compute_signals(models: list[TrainedModel], windows: WindowSet, splits: Splits, *,
-                    cache: Cache, key: str) -> BankSignals:
-    """Signals on every window of the pool recordings (the only ones with a membership label)."""
+                    cache: Cache, key: str, n_queries: int = 1, population: bool = False) -> BankSignals:
+    """Signals on every window of the pool recordings (the only ones with a membership label), with
+    `n_queries` yaw queries per window and, if `population`, the losses on the test recordings."""
+    if n_queries < 1:
+        raise ValueError(f"n_queries must be >= 1, got {n_queries}")
     idx = windows.windows_of(splits.pool)
     groups = windows.rec[idx]
     keep = splits.keep[:, groups]  # (M, R) -> (M, N)
-    ck = content_key({"models": key, "data": windows.digest, "idx": content_key(idx.tolist())})
+    pop_idx = windows.windows_of(splits.test) if population else np.zeros(0, np.int64)
+    ck = content_key({"models": key, "data": windows.digest, "idx": content_key(idx.tolist()),
+                      "queries": n_queries, "pop": content_key(pop_idx.tolist())})
     hit = cache.load_arrays("signals", ck)
-    if hit is not None and hit["loss"].shape == keep.shape:
-        return BankSignals(idx, groups, hit["loss"], hit["resid"], keep)
-    target = torch.from_numpy(windows.target[idx])
-    resid = np.stack([predict(m.model, windows, idx) - windows.target[idx] for m in models])  # (M, N, 2)
-    pred = torch.from_numpy(resid) + target  # (M, N, 2)
-    loss = per_example_loss(pred, target.expand_as(pred)).numpy()  # (M, N, 2) -> (M, N)
-    cache.save_arrays("signals", ck, {"loss": loss, "resid": resid})
-    return BankSignals(idx, groups, loss, resid, keep)
+    if hit is None or hit["loss"].shape != keep.shape:
+        loss, resid = _losses(models, windows, idx, 0.0)
+        hit = {"loss": loss, "resid": resid}
+        if n_queries > 1:  # query 0 is the unrotated window itself
+            rotated = [_losses(models, windows, idx, 2 * math.pi * a / n_queries)[0] for a in range(1, n_queries)]
+            hit["aug_loss"] = np.stack([loss, *rotated], axis=-1)  # A x (M, N) -> (M, N, A)
+        if population:
+            hit["pop_loss"] = _losses(models, windows, pop_idx, 0.0)[0]
+        cache.save_arrays("signals", ck, hit)
+    return BankSignals(idx, groups, hit["loss"], hit["resid"], keep, aug_loss=hit.get("aug_loss"),
+                       pop_loss=hit.get("pop_loss"))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -197,3 +197,51 @@ def bootstrap_interval(statistic: Callable[[np.ndarray], float], groups: np.ndar
         return float("nan"), float("nan")
     lo, hi = np.quantile(values, [alpha / 2, 1 - alpha / 2])
     return float(lo), float(hi)
+
+
+def rate_intervals(scores: np.ndarray, labels: np.ndarray, pred: np.ndarray, groups: np.ndarray, *,
+                   fprs: tuple[float, ...], n_boot: int = 1000, alpha: float = 0.05,
+                   rng: np.random.Generator) -> dict[str, tuple[float, float]]:
+    """Percentile (1 - alpha) intervals of AUC, balanced accuracy of `pred` and TPR at each FPR in
+    `fprs`, resampling whole groups (recordings) with replacement.
+
+    Same resampling as `bootstrap_interval`, computed with integer weights (how often each unit's
+    group was drawn) on one fixed sort of the scores, so a resample costs O(N) instead of a sort.
+    Keys: "auc", "success", "tpr_at_<f>" for f in fprs. Resamples without both classes are dropped.
+    """
+    s, y = _check(scores, labels)
+    pred = np.asarray(pred, dtype=bool).ravel()
+    g = np.asarray(groups).ravel()
+    if pred.shape != s.shape or g.shape != s.shape or n_boot < 1 or not 0 < alpha < 1:
+        raise ValueError(f"pred {pred.shape} and groups {g.shape} must match scores {s.shape}; "
+                         f"n_boot >= 1 and alpha in (0, 1), got {n_boot}, {alpha}")
+    ids, inverse = np.unique(g, return_inverse=True)
+    order = np.argsort(-s, kind="stable")
+    s_sorted = s[order]
+    run = np.r_[0, np.cumsum(s_sorted[1:] != s_sorted[:-1])]  # descending tie-run id of each sorted unit
+    n_runs = int(run[-1]) + 1
+    y_sorted, pred_sorted, inv_sorted = y[order], pred[order], inverse[order]
+    values = np.full((n_boot, 2 + len(fprs)), np.nan)
+    for b in range(n_boot):
+        counts = np.bincount(rng.integers(0, ids.size, size=ids.size), minlength=ids.size)
+        w = counts[inv_sorted].astype(np.float64)  # (N,) weight of each sorted unit
+        wp = np.bincount(run, weights=w * y_sorted, minlength=n_runs)
+        wn = np.bincount(run, weights=w * ~y_sorted, minlength=n_runs)
+        n_pos, n_neg = wp.sum(), wn.sum()
+        if n_pos == 0 or n_neg == 0:
+            continue
+        tp, fp = np.cumsum(wp), np.cumsum(wn)
+        values[b, 0] = float(np.sum(wp * (n_neg - fp + 0.5 * wn)) / (n_pos * n_neg))
+        hit_pos = np.sum(w * (y_sorted & pred_sorted)) / n_pos
+        hit_neg = np.sum(w * (~y_sorted & ~pred_sorted)) / n_neg
+        values[b, 1] = 0.5 * (hit_pos + hit_neg)
+        tp, fp = np.r_[0.0, tp], np.r_[0.0, fp]
+        for j, f in enumerate(fprs):
+            idx = int(np.searchsorted(fp, f * n_neg * (1 + 1e-12), side="right") - 1)
+            values[b, 2 + j] = tp[idx] / n_pos
+    names = ["auc", "success", *[f"tpr_at_{f:g}" for f in fprs]]
+    kept = values[np.isfinite(values[:, 0])]
+    if kept.size == 0:
+        return {k: (float("nan"), float("nan")) for k in names}
+    lo, hi = np.quantile(kept, [alpha / 2, 1 - alpha / 2], axis=0)  # (B, S) -> (S,) each
+    return {k: (float(lo[j]), float(hi[j])) for j, k in enumerate(names)}

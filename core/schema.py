@@ -61,10 +61,20 @@ SOURCES: dict[str, tuple[str, str]] = {
     "eps_lb_step_gdp": (AUDIT_STEP, "eps_lb_gdp"),
     "verdict_onerun": (AUDIT_ONERUN, "verdict"),
     "verdict_step": (AUDIT_STEP, "verdict"),
+    "mia_attack": (MIA_BEST, "attack"),
     "mia_success": (MIA_BEST, "success"),
+    "mia_success_lo": (MIA_BEST, "success_lo"),
+    "mia_success_hi": (MIA_BEST, "success_hi"),
     "mia_auc": (MIA_BEST, "auc"),
+    "mia_auc_lo": (MIA_BEST, "auc_lo"),
+    "mia_auc_hi": (MIA_BEST, "auc_hi"),
     "mia_tpr_1pct": (MIA_BEST, "tpr_1pct"),
+    "mia_tpr_1pct_lo": (MIA_BEST, "tpr_1pct_lo"),
+    "mia_tpr_1pct_hi": (MIA_BEST, "tpr_1pct_hi"),
     "mia_tpr_01pct": (MIA_BEST, "tpr_01pct"),
+    "mia_fpr_min": (MIA_BEST, "fpr_min"),
+    "mia_nonmembers": (MIA_BEST, "n_nonmembers"),
+    "mia_nonmember_recordings": (MIA_BEST, "n_nonmember_recordings"),
     "gia_similarity": (GIA_BEST, "similarity"),
     "gia_success": (GIA_BEST, "success"),
     "tra_success": (TRA, "success"),
@@ -78,12 +88,23 @@ SOURCES: dict[str, tuple[str, str]] = {
 }
 COLUMNS = ["defense", "eps_target", "delta", "guarantee", "privacy_unit", "eps_claimed", "eps_step_claimed",
            "eps_lb_onerun", "eps_lb_onerun_max", "eps_lb_step", "eps_lb_step_max", "eps_lb_step_gdp",
-           "verdict_onerun", "verdict_step", "mia_success", "mia_auc",
-           "mia_tpr_1pct", "mia_tpr_01pct", "gia_similarity", "gia_success", "tra_success",
+           "verdict_onerun", "verdict_step", "mia_attack", "mia_success", "mia_success_lo", "mia_success_hi",
+           "mia_auc", "mia_auc_lo", "mia_auc_hi", "mia_tpr_1pct", "mia_tpr_1pct_lo", "mia_tpr_1pct_hi",
+           "mia_tpr_01pct", "mia_fpr_min", "mia_nonmembers", "mia_nonmember_recordings", "gia_similarity", "gia_success", "tra_success",
            "tra_advantage", "ate", "rte", "vel_rmse", "seeds", "wall_s", "ate_naive", "model"]
-FRACTIONS = {"mia_success", "mia_tpr_1pct", "mia_tpr_01pct", "gia_success", "tra_success", "tra_advantage"}
-# the attack-strength columns the CI gate tracks: every one "higher = stronger attack"
+FRACTIONS = {"mia_success", "mia_success_lo", "mia_success_hi", "mia_tpr_1pct", "mia_tpr_1pct_lo",
+             "mia_tpr_1pct_hi", "mia_tpr_01pct", "mia_fpr_min", "gia_success", "tra_success", "tra_advantage"}
+# 95% intervals shown next to a column in the Markdown and LaTeX tables
+INTERVALS = {"mia_success": ("mia_success_lo", "mia_success_hi"), "mia_auc": ("mia_auc_lo", "mia_auc_hi"),
+             "mia_tpr_1pct": ("mia_tpr_1pct_lo", "mia_tpr_1pct_hi")}
+# columns that are n/a (not "not run") when the sample cannot resolve them: they need this column set
+RESOLVED_BY = {"mia_tpr_1pct": "mia_fpr_min", "mia_tpr_1pct_lo": "mia_fpr_min",
+               "mia_tpr_1pct_hi": "mia_fpr_min", "mia_tpr_01pct": "mia_fpr_min"}
+# the columns the CI gate tracks: every one fails when it rises. For the attack columns that means a
+# stronger attack; for mia_fpr_min, a smaller non-member sample (coarser FPR resolution).
 GATED = ("mia_success", "mia_auc", "mia_tpr_1pct", "mia_tpr_01pct", "gia_similarity", "gia_success",
-         "tra_success", "tra_advantage", "eps_lb_step", "eps_lb_onerun")
+         "tra_success", "tra_advantage", "eps_lb_step", "eps_lb_onerun", "mia_success_lo", "mia_success_hi",
+         "mia_auc_lo", "mia_auc_hi", "mia_tpr_1pct_lo", "mia_tpr_1pct_hi", "mia_fpr_min")
+NOT_ATTACK_STRENGTH = {"mia_fpr_min": "fewer non-member scores than the baseline: coarser FPR resolution"}
 VERDICT_COLUMNS = ("verdict_step", "verdict_onerun")
 PROVEN = "(eps,delta)-DP"  # the guarantee kind of a proven claim

@@ -25,14 +25,15 @@ from typing import Any
 
 from core.errors import InputError
 from core.io import atomic_write_text
-from core.schema import GATED, PROVEN, VERDICT_COLUMNS
+from core.schema import GATED, NOT_ATTACK_STRENGTH, PROVEN, VERDICT_COLUMNS
 from reports.table import row_label
 
 FORMAT = 1
 Z_SEEDS = 3.0
 VERDICTS = VERDICT_COLUMNS
-# absolute tolerances of the gated columns (fractions, AUC, epsilon); every one higher = stronger attack
-_TOLERANCES = (0.10, 0.10, 0.15, 0.15, 0.15, 0.50, 0.30, 0.30, 1.0, 1.0)
+# absolute tolerances of the gated columns (fractions, AUC, epsilon), in schema.GATED order; mia_fpr_min
+# is fixed by the design (1 / pooled non-member scores), so any rise fails
+_TOLERANCES = (0.10, 0.10, 0.15, 0.15, 0.15, 0.50, 0.30, 0.30, 1.0, 1.0, 0.10, 0.10, 0.10, 0.10, 0.15, 0.15, 0.0)
 DEFAULT_TOLERANCE: dict[str, float] = dict(zip(GATED, _TOLERANCES, strict=True))
 Cell = float | str | None
 
@@ -116,8 +117,9 @@ def check(table: list[dict[str, Cell]], baseline: dict[str, Any]) -> CheckResult
             compared += 1
             limit = entry["value"] + entry["tolerance"]
             if v > limit:
+                why = NOT_ATTACK_STRENGTH.get(m, "attack stronger")
                 failures.append(f"{_label(key)}: {m} = {v:.4g} exceeds the baseline {entry['value']:.4g} "
-                                f"+ tolerance {entry['tolerance']:.4g} (attack stronger)")
+                                f"+ tolerance {entry['tolerance']:.4g} ({why})")
         for vname in VERDICTS:
             now, before = row.get(vname), (base.get("verdicts") or {}).get(vname)
             if now != "violated":

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from core.io import atomic_write_text
 from core.results import Row
-from core.schema import COLUMNS, FRACTIONS, SOURCES
+from core.schema import COLUMNS, FRACTIONS, INTERVALS, RESOLVED_BY, SOURCES
 from reports.paper import PAPER_EPS, PAPER_LABELS, PAPER_ROWS
 
 Cell = float | str | None
@@ -41,7 +41,8 @@ def build_table(rows: list[Row]) -> list[dict[str, Cell]]:
         for col in COLUMNS:
             if col in out:
                 continue
-            vals = [v for v in groups[key].get(col, []) if v is not None]
+            # NaN is "measured but undefined" (e.g. an unresolvable TPR): like results.jsonl's null
+            vals = [v for v in groups[key].get(col, []) if v is not None and not (isinstance(v, float) and math.isnan(v))]
             out[col] = _mean(vals)
             if len(seeds[key]) > 1 and vals and all(isinstance(v, int | float) for v in vals):
                 m = float(sum(vals)) / len(vals)
@@ -83,19 +84,27 @@ def to_csv(table: list[dict[str, Cell]]) -> str:
 
 SUMMARY = ["defense", "eps_target", "guarantee", "eps_claimed", "eps_step_claimed", "eps_lb_step",
            "eps_lb_step_max", "eps_lb_step_gdp", "verdict_step", "eps_lb_onerun", "eps_lb_onerun_max",
-           "verdict_onerun", "mia_success", "mia_auc", "gia_similarity", "tra_success", "ate", "ate_naive", "rte",
+           "verdict_onerun", "mia_attack", "mia_success", "mia_auc", "mia_tpr_1pct", "mia_fpr_min",
+           "mia_nonmembers", "mia_nonmember_recordings", "gia_similarity", "tra_success", "ate", "ate_naive", "rte",
            "vel_rmse", "model"]
 # settings and ceilings, not measurements: no spread shown
-NO_STD = {"eps_target", "eps_claimed", "eps_step_claimed", "eps_lb_step_max", "eps_lb_onerun_max", "wall_s"}
+NO_STD = {"eps_target", "eps_claimed", "eps_step_claimed", "eps_lb_step_max", "eps_lb_onerun_max", "wall_s",
+          "mia_fpr_min", "mia_nonmembers", "mia_nonmember_recordings"}
 PAPER_COLS = {"mia_success", "gia_similarity", "tra_success", "ate"}
 
 
 def _cell(row: dict[str, Cell], col: str) -> str:
-    """A summary cell: the mean, with "± std" when the row has several seeds."""
+    """A summary cell: the mean, "± std" when the row has several seeds, "[lo, hi]" for a column with
+    a 95% interval, and "n/a" where the sample cannot resolve the column."""
+    if row.get(col) is None and col in RESOLVED_BY and row.get(RESOLVED_BY[col]) is not None:
+        return "n/a"
     text = _fmt(row.get(col), col, percent=True)
     std = row.get(col + "_std")
     if isinstance(std, float) and isinstance(row.get(col), float) and col not in NO_STD:
         text += " ± " + _fmt(std, col, percent=True)
+    lo, hi = (row.get(c) for c in INTERVALS.get(col, ("", "")))
+    if isinstance(lo, float) and isinstance(hi, float):
+        text += f" [{_fmt(lo, col, percent=True)}, {_fmt(hi, col, percent=True)}]"
     return text
 
 

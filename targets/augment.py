@@ -40,6 +40,11 @@ def _rotation(theta: torch.Tensor) -> torch.Tensor:
     return torch.stack([torch.stack([c, -s], -1), torch.stack([s, c], -1)], -2)  # (B,) -> (B, 2, 2)
 
 
+def yaw_rotation(theta: float) -> torch.Tensor:
+    """The (2, 2) rotation of the horizontal plane by `theta` radians."""
+    return _rotation(torch.tensor([theta], dtype=torch.float32))[0]  # (1, 2, 2) -> (2, 2)
+
+
 def horizontal_transform(x: torch.Tensor, y: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Apply per-example 2x2 maps t (B, 2, 2) to gyro xy, accel xy of x (B, 6, T) and to y (B, 2)."""
     x = x.clone()

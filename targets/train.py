@@ -27,7 +27,7 @@ from core.errors import TrainingDiverged
 from core.seeds import torch_gen
 from defenses import plugin_digest
 from defenses.base import Defense, TrainingPlan
-from targets.augment import AugmentConfig, augment
+from targets.augment import AugmentConfig, augment, horizontal_transform, yaw_rotation
 from targets.data.windows import WindowSet
 from targets.grads import batch_gradient, per_example_loss, per_sample_gradients
 from targets.model import ConvXformer, ModelConfig, build_model
@@ -99,13 +99,26 @@ def make_plan(cfg: TrainConfig, *, n_train: int, eps: float | None, delta: float
 
 def predict(model: ConvXformer, windows: WindowSet, idx: np.ndarray, *, batch: int = 1024) -> np.ndarray:
     """Model velocities (len(idx), 2) in eval mode."""
+    return rotated_predict(model, windows, idx, 0.0, batch=batch)[0]
+
+
+def rotated_predict(model: ConvXformer, windows: WindowSet, idx: np.ndarray, yaw: float, *,
+                    batch: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+    """(velocities, targets), each (len(idx), 2), for windows rotated by `yaw` about the vertical:
+    gyro and accel xy and the velocity target rotated alike (the training augmentation's yaw)."""
     model.eval()
-    out = []
+    out, tgt = [], []
+    rot = yaw_rotation(yaw)
     with torch.no_grad():
         for lo in range(0, len(idx), batch):
-            x, _ = windows.batch(idx[lo:lo + batch])
+            x, y = windows.batch(idx[lo:lo + batch])
+            if yaw != 0.0:
+                x, y = horizontal_transform(x, y, rot.expand(len(x), 2, 2))  # (2, 2) -> (B, 2, 2)
             out.append(model(x).numpy())
-    return np.concatenate(out, axis=0) if out else np.zeros((0, 2), dtype=np.float32)
+            tgt.append(y.numpy())
+    if not out:
+        return np.zeros((0, 2), dtype=np.float32), np.zeros((0, 2), dtype=np.float32)
+    return np.concatenate(out, axis=0), np.concatenate(tgt, axis=0)
 
 
 def predictor(model: ConvXformer) -> Callable[[np.ndarray], np.ndarray]:

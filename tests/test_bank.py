@@ -69,6 +69,33 @@ def test_signals_are_each_models_loss_on_each_pool_window(setup, tmp_path: Path)
         assert sig.keep[m, j] == splits.keep[m, windows.rec[sig.idx[j]]]
     cached = compute_signals(models[::-1], windows, splits, cache=cache, key="k")  # same key: a cache hit
     np.testing.assert_array_equal(cached.loss, sig.loss)
+    assert sig.aug_loss is None and sig.pop_loss is None
+
+
+def test_yaw_queries_and_population_signals(setup, tmp_path: Path) -> None:
+    windows, splits, recipe, val = setup
+    cache = Cache(tmp_path)
+    models = train_bank(recipe, windows, splits, val, cfg=BankConfig(n_models=3, workers=1), cache=cache)
+    sig = compute_signals(models, windows, splits, cache=cache, key="k", n_queries=4, population=True)
+    assert sig.aug_loss.shape == (*sig.loss.shape, 4)
+    np.testing.assert_allclose(sig.aug_loss[..., 0], sig.loss, rtol=1e-6)  # query 0: unrotated
+    j, m = 3, 1
+    x, y = windows.batch(sig.idx[j:j + 1])
+    c, s_ = np.cos(np.pi / 2), np.sin(np.pi / 2)  # query 1 of 4: a quarter turn of the horizontal plane
+    rot = torch.tensor([[c, -s_], [s_, c]], dtype=torch.float32)
+    xr = x.clone()
+    for lo in (0, 3):  # gyro xy, accel xy
+        xr[0, lo:lo + 2] = rot @ x[0, lo:lo + 2]
+    models[m].model.eval()
+    with torch.no_grad():
+        want = float(per_example_loss(models[m].model(xr), (rot @ y[0])[None])[0])
+    assert sig.aug_loss[m, j, 1] == pytest.approx(want, rel=1e-4)
+    assert not np.allclose(sig.aug_loss[..., 1], sig.loss)  # the model is not rotation invariant
+    test_windows = windows.windows_of(splits.test)
+    assert sig.pop_loss.shape == (3, len(test_windows))
+    with torch.no_grad():
+        x0, y0 = windows.batch(test_windows[:1])
+        assert sig.pop_loss[2, 0] == pytest.approx(float(per_example_loss(models[2].model(x0), y0)[0]), rel=1e-5)
 
 
 def test_bank_config_names_bad_values() -> None:

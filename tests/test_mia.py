@@ -1,21 +1,25 @@
-"""Membership-inference attacks and metrics (attacks/mia/: base, evaluate, run, loss, shadow, lira, rmia).
+"""Membership-inference attacks and metrics (attacks/mia/: base, evaluate, run, loss, shadow, lira,
+lira_rec, rmia).
 
-Fast-versus-slow reference implementations of LiRA and RMIA, statistical
+Fast-versus-slow reference implementations of the reference balancing, LiRA and RMIA, statistical
 checks on synthetic signals with known separation (per-example difficulty makes LiRA beat LOSS; no
 membership signal gives AUC 0.5), and the threat-model checks: no attack reads keep[target], and the
-"success" threshold is chosen without the target's labels.
+"success" threshold is chosen without the target's labels. The newer attacks (augmented queries,
+recording level, held-out population) and intervals are in tests/test_mia_strong.py.
 """
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy import stats
 
-from attacks.mia.base import Signals, balanced_sides
+from attacks.mia.base import Signals, balance, balance_rng
 from attacks.mia.evaluate import evaluate_attack, leave_one_out, shadow_scores
-from attacks.mia.lira import Lira, LiraConfig, masked_median
+from attacks.mia.gauss import masked_median
+from attacks.mia.lira import Lira, LiraConfig
 from attacks.mia.loss import Loss
 from attacks.mia.registry import MIA_ATTACKS
 from attacks.mia.rmia import Rmia, RmiaConfig
@@ -42,7 +46,7 @@ def synth(
     keep = np.repeat(rng.random((m, n // group_size)) < 0.5, group_size, axis=1)  # (M, G) -> (M, N)
     loss = d * np.exp(-delta * keep + noise * rng.normal(size=(m, n)))
     resid = rng.normal(size=(m, n, 2)) * np.sqrt(loss / 2)[..., None]  # (M, N) -> (M, N, 1)
-    return Signals(loss=loss, keep=keep, resid=resid)
+    return Signals(loss=loss, keep=keep, resid=resid, groups=np.arange(n) // group_size)
 
 
 FAST_SHADOW = ShadowConfig(max_train_rows=3000, max_iter=30)
@@ -101,29 +105,45 @@ def test_masked_median_matches_loop() -> None:
     np.testing.assert_allclose(masked_median(x, mask), want, equal_nan=True)
 
 
-def slow_sides(keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per example: the first min(n_in, n_out) IN and OUT models (all of one side if the other is empty)."""
-    use_in, use_out = np.zeros_like(keep), np.zeros_like(keep)
+def slow_balance(keep: np.ndarray, priority: np.ndarray) -> np.ndarray:
+    """Per example: the min(n_in, n_out) IN and OUT models of lowest priority (none if a side is empty)."""
+    valid = np.zeros_like(keep)
     for j in range(keep.shape[1]):
         ins, outs = np.flatnonzero(keep[:, j]), np.flatnonzero(~keep[:, j])
-        n = min(len(ins), len(outs)) or max(len(ins), len(outs))
-        use_in[ins[:n], j] = True
-        use_out[outs[:n], j] = True
-    return use_in, use_out
+        n = min(len(ins), len(outs))
+        for side in (ins, outs):
+            valid[side[np.argsort(priority[side, j], kind="stable")[:n]], j] = True
+    return valid
 
 
-def test_balanced_sides_matches_loop() -> None:
-    keep = np.random.default_rng(11).random((9, 400)) < 0.4
-    keep[:, 0], keep[:, 1] = True, False  # one side empty
-    for got, want in zip(balanced_sides(keep), slow_sides(keep), strict=True):
-        np.testing.assert_array_equal(got, want)
+@pytest.mark.parametrize("grouped", [False, True])
+def test_balance_matches_loop(grouped: bool) -> None:
+    keep = np.repeat(np.random.default_rng(11).random((9, 100)) < 0.4, 4, axis=1)  # (K, R) -> (K, 4 R)
+    keep[:, :4], keep[:, 4:8] = True, False  # one side empty: no reference survives
+    groups = np.arange(400) // 4 if grouped else None
+    sig = Signals(loss=np.ones(keep.shape), keep=keep, groups=groups)
+    got = balance(sig, np.random.default_rng(3))
+    rng = np.random.default_rng(3)
+    priority = rng.random((9, 100))[:, groups] if grouped else rng.random((9, 400))
+    want = slow_balance(keep, priority)
+    np.testing.assert_array_equal(got.valid, want)
+    np.testing.assert_array_equal(got.keep, keep & want)
+    assert np.isnan(got.loss[~want]).all() and (got.loss[want] == 1).all()
+    assert not got.valid[:, :8].any()
+    if grouped:  # a recording's windows keep the same references
+        assert (got.valid.reshape(9, 100, 4) == got.valid[:, ::4, None]).all()
+
+
+def balanced_refs(sig: Signals, target: int) -> Signals:
+    """The references an attack sees for `target` (the interface's balancing, tested above)."""
+    return balance(sig.without(target), balance_rng(sig.n_models, target))
 
 
 def slow_lira(sig: Signals, target: int, cfg: LiraConfig) -> np.ndarray:
-    refs = [m for m in range(sig.n_models) if m != target]
-    loss, keep = sig.loss[refs], sig.keep[refs]
-    use_in, use_out = slow_sides(keep)
-    c = cfg.c * np.median(loss[~keep])
+    refs = balanced_refs(sig, target)
+    loss, keep = refs.loss, refs.keep
+    use_in, use_out = refs.sides()
+    c = cfg.c * np.median(loss[use_out])
     phi, phi_t = -np.log(loss + c), -np.log(sig.loss[target] + c)
 
     def side(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -145,11 +165,14 @@ def slow_lira(sig: Signals, target: int, cfg: LiraConfig) -> np.ndarray:
     mu_out, var_out, n_out = side(use_out)
     if cfg.mode == "offline":
         for j in np.flatnonzero(n_out == 0):
-            mu_out[j], var_out[j] = np.median(phi[~keep]), np.var(phi[~keep])
+            mu_out[j], var_out[j] = np.median(phi[use_out]), np.var(phi[use_out])
         return stats.norm.logcdf(phi_t, mu_out, np.sqrt(var_out))
     mu_in, var_in, n_in = side(use_in)
     shift = np.median([mu_in[j] - mu_out[j] for j in range(sig.n_examples) if n_in[j] and n_out[j]])
+    med_out = np.median([mu_out[j] for j in range(sig.n_examples) if n_out[j]])
     for j in range(sig.n_examples):
+        if not n_in[j] and not n_out[j]:  # no reference at all: the typical OUT location
+            mu_out[j] = med_out
         mu_in[j] = mu_in[j] if n_in[j] else mu_out[j] + shift
         mu_out[j] = mu_out[j] if n_out[j] else mu_in[j] - shift
     norm = stats.norm
@@ -160,18 +183,18 @@ def slow_lira(sig: Signals, target: int, cfg: LiraConfig) -> np.ndarray:
 @pytest.mark.parametrize("variance", ["global", "per_example", "shrunk"])
 def test_lira_matches_slow_reference(mode: str, variance: str) -> None:
     sig = synth(m=6, n=300, seed=4)  # 5 references: some examples have no IN or no OUT model
-    assert (sig.keep[1:].sum(0) == 0).any() and (sig.keep[1:].sum(0) == 5).any()
+    assert (sig.keep[1:].sum(0) == 0).any() and (sig.keep[1:].sum(0) == 5).any()  # the fallback runs
     cfg = LiraConfig(mode=mode, variance=variance)
     np.testing.assert_allclose(Lira(cfg).score(sig, 0), slow_lira(sig, 0, cfg), rtol=1e-9, atol=1e-9)
 
 
 def test_lira_residual_matches_slow_reference() -> None:
     sig = synth(m=8, n=200, seed=5)
-    refs = np.arange(1, 8)
-    r, keep = sig.resid[refs], sig.keep[refs]
+    refs = balanced_refs(sig, 0)
+    r = refs.resid
     want = np.zeros(sig.n_examples)
     params = []
-    for mask in slow_sides(keep):
+    for mask in refs.sides():
         seen = [j for j in range(sig.n_examples) if mask[:, j].any()]
         mu = np.full((sig.n_examples, 2), np.nan)
         for j in seen:
@@ -183,6 +206,8 @@ def test_lira_residual_matches_slow_reference() -> None:
     both = ~np.isnan(mi[:, 0]) & ~np.isnan(mo[:, 0])
     assert not both.all()  # the fallback for examples without an IN (or OUT) model is exercised
     shift = np.median(mi[both] - mo[both], axis=0)
+    none = np.isnan(mi[:, 0]) & np.isnan(mo[:, 0])  # no reference at all: the typical OUT location
+    mo[none] = np.median(mo[~np.isnan(mo[:, 0])], axis=0)
     mi = np.where(np.isnan(mi), mo + shift, mi)
     mo = np.where(np.isnan(mo), mi - shift, mo)
     mvn = stats.multivariate_normal
@@ -194,22 +219,32 @@ def test_lira_residual_matches_slow_reference() -> None:
 
 
 def slow_rmia(sig: Signals, target: int, cfg: RmiaConfig, a: float) -> np.ndarray:
-    refs = [m for m in range(sig.n_models) if m != target]
-    loss, keep = sig.loss[refs], sig.keep[refs]
-    tau2 = np.median(loss[~keep]) if cfg.tau2 is None else cfg.tau2
-    p, p_t = np.exp(-loss / (2 * tau2)), np.exp(-sig.loss[target] / (2 * tau2))
+    refs = balanced_refs(sig, target)
+    use_in, use_out = refs.sides()
+    tau2 = np.median(refs.loss[use_out]) if cfg.tau2 is None else cfg.tau2
+    p, p_t = np.exp(-refs.loss / (2 * tau2)), np.exp(-sig.loss[target] / (2 * tau2))
+
+    def pr(p_ref: np.ndarray, p_out: np.ndarray) -> float:
+        if cfg.mode == "online":
+            return p_ref.mean()
+        return 0.5 * ((1 + a) * (p_out.mean() if len(p_out) else p_ref.mean()) + (1 - a))
+
+    typical = np.median([np.log(p[use_in[:, j] | use_out[:, j], j].mean()) for j in range(sig.n_examples)
+                         if (use_in[:, j] | use_out[:, j]).any()])
     ratio = np.zeros(sig.n_examples)
-    use_in, use_out = slow_sides(keep)
     for j in range(sig.n_examples):
         used = p[use_in[:, j] | use_out[:, j], j]
-        if cfg.mode == "online":
-            px = used.mean()
-        else:
-            out = p[use_out[:, j], j]
-            px = 0.5 * ((1 + a) * (out.mean() if len(out) else used.mean()) + (1 - a))
-        ratio[j] = p_t[j] / px
-    zs = range(sig.n_examples) if sig.population is None else np.flatnonzero(sig.population)
-    return np.array([np.mean([ratio[x] / ratio[z] > cfg.gamma for z in zs]) for x in range(sig.n_examples)])
+        used = used if len(used) else np.array([np.exp(typical)])  # no reference: the typical mean
+        ratio[j] = p_t[j] / pr(used, p[use_out[:, j], j])
+    if sig.pop_loss is None or cfg.mode == "online":  # held-out z is an offline-mode option
+        z_ratio = ratio
+    else:  # z's Pr from as many references as an example's OUT fit uses (the typical count)
+        n_out = use_out.sum(axis=0)
+        h = int(np.median(n_out[n_out > 0]))
+        pz = np.exp(-sig.pop_loss / (2 * tau2))
+        z_ratio = np.array([pz[target, z] / pr(np.delete(pz[:, z], target)[:h], np.delete(pz[:, z], target)[:h])
+                            for z in range(pz.shape[1])])
+    return np.array([np.mean(ratio[x] / z_ratio > cfg.gamma) for x in range(sig.n_examples)])
 
 
 @pytest.mark.parametrize(
@@ -224,17 +259,21 @@ def slow_rmia(sig: Signals, target: int, cfg: RmiaConfig, a: float) -> np.ndarra
 def test_rmia_matches_slow_reference(cfg: RmiaConfig, with_population: bool) -> None:
     sig = synth(m=5, n=250, seed=6)
     if with_population:
-        sig = Signals(loss=sig.loss, keep=sig.keep, population=np.arange(250) % 3 == 0)
+        pop = np.exp(np.random.default_rng(1).normal(size=(5, 90)))
+        sig = Signals(loss=sig.loss, keep=sig.keep, pop_loss=pop)
     got, want = Rmia(cfg).score(sig, 0), slow_rmia(sig, 0, cfg, cfg.a)
-    z = 250 if not with_population else int(sig.population.sum())
+    z = 250 if not with_population else 90
     assert np.max(np.abs(got - want)) <= 1.0 / z + 1e-12 and np.mean(np.abs(got - want)) < 1e-3
 
 
 def test_rmia_tuned_a_is_the_grid_argmax_on_a_reference_model() -> None:
     sig = synth(m=8, n=1500, seed=7, delta=0.4)
-    refs = sig.without(0)  # the target's row is not available to the tuning
+    refs = balanced_refs(sig, 0)  # the target's row is not available to the tuning
     cfg = RmiaConfig(a_grid=(0.0, 0.25, 0.5, 0.75, 1.0))
-    aucs = [auc(Rmia(RmiaConfig(tune_a=False, a=a)).score(refs, 0), refs.keep[0]) for a in cfg.a_grid]
+    cols = refs.valid[0]  # the first reference model plays target where it is usable
+    plain = Signals(loss=np.where(refs.valid, refs.loss, 0.0), keep=refs.keep, valid=refs.valid)
+    aucs = [auc(Rmia(RmiaConfig(tune_a=False, a=a)).score(plain, 0)[cols], refs.keep[0][cols])
+            for a in cfg.a_grid]
     assert Rmia(cfg).tune_a(refs) == cfg.a_grid[int(np.argmax(aucs))]
     assert max(aucs) - min(aucs) > 1e-4  # the grid matters on this data, so the test can fail
 
@@ -264,7 +303,7 @@ def test_no_membership_signal_gives_chance(name: str) -> None:
 def test_balanced_keep_matrix_without_signal_gives_chance_at_recording_level(attack) -> None:
     # the harness's design: every recording in exactly half of M = 8 models, leave-one-out targets,
     # recording score = mean over its windows. Unbalanced IN/OUT reference counts made LiRA's score
-    # lower for members here (AUC 0.30-0.35 before mia_base.balanced_sides).
+    # lower for members here (AUC 0.30-0.35 before the references were balanced).
     rng = np.random.default_rng(21)
     m, n_rec, per = 8, 160, 25
     keep_rec = np.zeros((m, n_rec), dtype=bool)
@@ -276,7 +315,7 @@ def test_balanced_keep_matrix_without_signal_gives_chance_at_recording_level(att
     resid = rng.normal(size=(*keep.shape, 2)) * np.sqrt(loss / 2)[..., None]  # (M, N) -> (M, N, 1)
     sig = Signals(loss=loss, keep=keep, resid=resid)
     groups = np.arange(n_rec * per) // per
-    r = leave_one_out(attack, sig, [0, 1, 2, 3], groups=groups, n_pseudo=2)["recording"]
+    r = leave_one_out(attack, sig, [0, 1, 2, 3], groups=groups, n_pseudo=2, n_boot=100)["recording"]
     assert abs(r["auc"] - 0.5) < 0.06, r["auc"]
 
 
@@ -285,10 +324,10 @@ def test_scores_never_read_keep_of_target(attack) -> None:
     sig = synth(m=6, n=600, seed=10)
     keep = sig.keep.copy()
     keep[2] = np.random.default_rng(0).permutation(keep[2])
-    shuffled = Signals(loss=sig.loss, keep=keep, resid=sig.resid)
+    shuffled = dataclasses.replace(sig, keep=keep)
     np.testing.assert_array_equal(attack.score(sig, 2), attack.score(shuffled, 2))
     keep[3] = ~keep[3]  # a reference model's labels do matter (except to LOSS)
-    changed = Signals(loss=sig.loss, keep=keep, resid=sig.resid)
+    changed = dataclasses.replace(sig, keep=keep)
     assert attack.name == "loss" or not np.array_equal(attack.score(sig, 2), attack.score(changed, 2))
 
 
@@ -306,7 +345,7 @@ def test_threshold_is_chosen_without_target_labels() -> None:
     assert r["threshold"] == want
     flipped = sig.keep.copy()
     flipped[0] = ~flipped[0]  # invert the target's labels: the threshold must not move
-    r2 = evaluate_attack(attack, Signals(loss=sig.loss, keep=flipped), 0, n_pseudo=3)["window"]
+    r2 = evaluate_attack(attack, dataclasses.replace(sig, keep=flipped), 0, n_pseudo=3)["window"]
     assert r2["threshold"] == r["threshold"]
     assert r2["success"] == pytest.approx(1 - r["success"]) and r2["auc"] == pytest.approx(1 - r["auc"])
     assert r["success"] > 0.65 and r["shadow_success"] > 0.65

@@ -34,14 +34,43 @@ def test_csv_has_the_design_columns_in_order_and_fractions_in_unit_interval() ->
     header = lines[0].split(",")
     required = ["defense", "eps_target", "delta", "guarantee", "privacy_unit", "eps_claimed", "eps_step_claimed",
                 "eps_lb_onerun", "eps_lb_onerun_max", "eps_lb_step", "eps_lb_step_max", "eps_lb_step_gdp",
-                "verdict_onerun", "verdict_step", "mia_success", "mia_auc", "mia_tpr_1pct",
-                "mia_tpr_01pct", "gia_similarity", "gia_success", "tra_success", "tra_advantage", "ate", "rte",
+                "verdict_onerun", "verdict_step", "mia_attack", "mia_success", "mia_success_lo", "mia_success_hi",
+                "mia_auc", "mia_auc_lo", "mia_auc_hi", "mia_tpr_1pct", "mia_tpr_1pct_lo", "mia_tpr_1pct_hi",
+                "mia_tpr_01pct", "mia_fpr_min", "mia_nonmembers", "mia_nonmember_recordings", "gia_similarity", "gia_success", "tra_success", "tra_advantage", "ate", "rte",
                 "vel_rmse", "seeds", "wall_s"]
     assert header[:len(required)] == required == COLUMNS[:len(required)]
     table = build_table(golden_rows())
     for row in table:
         for col in ("mia_success", "tra_success", "gia_success", "mia_tpr_1pct"):
             assert row[col] is None or 0.0 <= row[col] <= 1.0
+
+
+def test_intervals_are_shown_and_unresolvable_rates_are_na_not_missing() -> None:
+    table = build_table(golden_rows())
+    md = to_markdown(table)
+    none_row = [line for line in md.splitlines() if line.startswith("| none ")][0]
+    assert "0.7218 [0.66, 0.78]" in none_row and "68.4 [63.0, 74.0]" in none_row
+    gani = [r for r in table if r["defense"] == "gani"][0]
+    assert gani["mia_tpr_1pct"] is None and gani["mia_fpr_min"] == pytest.approx(0.05)
+    gani_line = [line for line in md.splitlines() if line.startswith("| gani ")][0]
+    assert "| n/a |" in gani_line  # measured, but 20 non-member scores cannot resolve 1% FPR
+    assert ",,,,,0.05,20.0,10.0," in [line for line in to_csv(table).splitlines() if line.startswith("gani")][0]
+    tex = to_latex(table)
+    assert "n/a" in tex.split("gani")[1].split(r"\\")[0]
+
+
+def test_the_gate_fails_when_the_non_member_sample_shrinks() -> None:
+    table = build_table(golden_rows())
+    baseline = make_baseline(table, profile="smoke", config_digest="x")
+    assert baseline["rows"][0]["metrics"]["mia_fpr_min"]["tolerance"] == 0.0
+    assert baseline["rows"][0]["metrics"]["mia_auc_lo"]["value"] == pytest.approx(0.66)
+    assert check(table, baseline).passed
+    smaller = copy.deepcopy(table)
+    smaller[0]["mia_fpr_min"] = 0.01  # 100 instead of 324 non-member scores
+    smaller[0]["mia_auc_lo"] = 0.9
+    failures = check(smaller, baseline).failures
+    assert any("mia_fpr_min" in f and "coarser FPR resolution" in f for f in failures)
+    assert any("mia_auc_lo" in f and "attack stronger" in f for f in failures)
 
 
 def test_several_seeds_are_averaged_with_a_sample_std() -> None:

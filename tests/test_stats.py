@@ -15,6 +15,7 @@ from attacks.stats import (
     clopper_pearson,
     clopper_pearson_lower,
     clopper_pearson_upper,
+    rate_intervals,
     roc_curve,
     threshold_balanced_accuracy,
     tpr_at_fpr,
@@ -157,6 +158,31 @@ def test_bootstrap_matches_a_slow_loop_and_resamples_whole_groups() -> None:
         counts = np.bincount(groups[idx], minlength=12)
         sizes = np.bincount(groups, minlength=12)
         assert np.all(counts % sizes == 0)
+
+
+def test_rate_intervals_match_explicit_resamples() -> None:
+    # the weighted O(N) resample against concatenating the drawn recordings and recomputing
+    rng = np.random.default_rng(2)
+    groups = np.repeat(np.arange(30), rng.integers(1, 5, size=30))
+    y = np.repeat(rng.random(30) < 0.5, np.bincount(groups))
+    s = np.round(rng.normal(size=groups.size) + 0.8 * y, 1)  # rounded: many ties
+    pred = s > 0.3
+    fast = rate_intervals(s, y, pred, groups, fprs=(0.05, 0.2), n_boot=300, rng=np.random.default_rng(7))
+    draw = np.random.default_rng(7)
+    vals = []
+    for _ in range(300):
+        pick = draw.integers(0, 30, size=30)
+        idx = np.concatenate([np.flatnonzero(groups == g) for g in pick])
+        if y[idx].all() or not y[idx].any():
+            continue
+        vals.append([auc(s[idx], y[idx]), balanced_accuracy_of(pred[idx], y[idx]),
+                     tpr_at_fpr(s[idx], y[idx], 0.05)["tpr"], tpr_at_fpr(s[idx], y[idx], 0.2)["tpr"]])
+    lo, hi = np.quantile(np.array(vals), [0.025, 0.975], axis=0)
+    got = [fast[k] for k in ("auc", "success", "tpr_at_0.05", "tpr_at_0.2")]
+    np.testing.assert_allclose([g[0] for g in got], lo, atol=1e-12)
+    np.testing.assert_allclose([g[1] for g in got], hi, atol=1e-12)
+    with pytest.raises(ValueError, match="groups"):
+        rate_intervals(s, y, pred, groups[:-1], fprs=(0.1,), rng=rng)
 
 
 def test_bootstrap_covers_the_mean_of_clustered_data() -> None:

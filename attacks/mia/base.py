@@ -1,22 +1,27 @@
 """The membership-inference interface: cached per-example signals in, one score per example out.
 
 Signals hold, for M models and N examples (windows), the loss `loss[m, n]`, optionally the residual
-`resid[m, n, :] = prediction - target`, and the training mask `keep[m, n]`. An attack scores the
-examples for one target model t using the target's own signals and the *other* M - 1 models as its
-shadow / reference models (trained under the same defense, docs/methods.md section 1.1).
+`resid[m, n, :] = prediction - target`, the losses of A yaw-rotated queries `aug_loss[m, n, a]`, the
+recording of each example `groups[n]`, the losses on a held-out population `pop_loss[m, z]` (windows
+in no model's training set), and the training mask `keep[m, n]`. An attack scores the examples for
+one target model t from the target's own signals (a `Query`) and the *other* M - 1 models as its
+reference models (trained under the same defense, docs/methods.md section 1.1).
 
-The base class enforces the threat model structurally: `score` hands a subclass only the target's
-signal rows and a `Signals` object of the reference models, so `keep[t]` is never reachable from an
-attack. Higher score = more likely member.
-
-`balanced_sides(keep)`: per example, the IN and OUT reference models that LiRA and RMIA fit, with
-the larger side cut to the size of the smaller. Why: with a balanced keep matrix (every recording in
-half of the M models) and leave-one-out targets, a member of the target has M/2 - 1 IN references
-and M/2 OUT ones, a non-member the reverse. The side with fewer models has the noisier location
-estimate, so even without any membership signal E[log N(phi; mu_in) - log N(phi; mu_out)] is lower
-for members: measured on `default` dpsgd, recording-level LiRA AUC 0.29 (a spurious anti-signal, the
-recording mean accumulating the bias over its windows). Equal counts make the null distribution of
-the score the same for members and non-members.
+The base class enforces the threat model structurally, before any attack sees the data:
+1. `score` hands a subclass the target's `Query` (no keep row) and a `Signals` of the references,
+   so `keep[t]` is never reachable from an attack.
+2. The references are balanced (`balance`): per example, equally many IN and OUT references stay
+   valid, the extra ones of the larger side are dropped at random, and dropped entries carry NaN
+   signals and keep = False. Why: with a balanced keep matrix (every recording in half of the
+   models) and leave-one-out targets, a member of the target has M/2 - 1 IN references and M/2 OUT
+   ones, a non-member the reverse, so the references' keep matrix alone reveals membership (the
+   spurious recording-level LiRA AUC of 0.29 measured on `default` dpsgd before balancing was this
+   leak). After balancing, the keep matrix an attack sees has the same distribution for members and
+   non-members; `tests/test_mia.py` checks that an attack reading only it scores AUC 0.5. Random
+   (not lowest-index) dropping matters: the identity of the dropped model would otherwise leak.
+   Draws are per (model, recording) when `groups` is given, so a recording's windows keep the same
+   references, and seeded by (M, target), so scores are reproducible.
+Higher score = more likely member.
 """
 from __future__ import annotations
 
@@ -29,10 +34,18 @@ import numpy as np
 from core.config import Config
 from core.errors import ConfigError
 
+_BALANCE_SEED = 0x6D1A  # the balancing draws: a fixed stream per (n_models, target)
+OPTIONAL = ("resid", "aug_loss", "groups", "pop_loss")  # signals an attack may require
+
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class MiaConfig(Config):
     """Base of every MIA attack's config."""
+
+
+def _finite_where(x: np.ndarray, valid: np.ndarray, name: str) -> None:
+    if not np.all(np.isfinite(x[valid])):
+        raise ValueError(f"{name} must be finite (NaN is allowed only at entries marked invalid)")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -40,15 +53,19 @@ class Signals:
     """Per-model, per-example attack signals.
 
     loss: (M, N) float, >= 0. keep: (M, N) bool, example n in model m's training set.
-    resid: optional (M, N, D) float residuals (D = 2 for the velocity regressor).
-    population: optional (N,) bool, examples the attacker knows are in no model's training set
-    (RMIA's population points z); None: the attacker uses every example as z.
+    resid: optional (M, N, D) residuals. aug_loss: optional (M, N, A) losses of A yaw-rotated queries
+    (query 0 is the unrotated window). groups: optional (N,) recording of each example.
+    pop_loss: optional (M, Z) losses on Z population windows that are in no model's training set.
+    valid: optional (M, N) bool, the entries an attack may use (None: all); set by `balance`.
     """
 
     loss: np.ndarray
     keep: np.ndarray
     resid: np.ndarray | None = None
-    population: np.ndarray | None = None
+    aug_loss: np.ndarray | None = None
+    groups: np.ndarray | None = None
+    pop_loss: np.ndarray | None = None
+    valid: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         loss = np.asarray(self.loss, dtype=np.float64)
@@ -59,22 +76,38 @@ class Signals:
             if not np.all((keep == 0) | (keep == 1)):
                 raise ValueError("keep must be boolean or 0/1")
             keep = keep.astype(bool)
-        if not np.all(np.isfinite(loss)) or np.any(loss < 0):
-            raise ValueError("loss must be finite and >= 0")
-        object.__setattr__(self, "loss", loss)
-        object.__setattr__(self, "keep", keep)
-        if self.resid is not None:
-            resid = np.asarray(self.resid, dtype=np.float64)
-            if resid.ndim != 3 or resid.shape[:2] != loss.shape:
-                raise ValueError(f"resid {resid.shape} must be (M, N, D) with (M, N) = {loss.shape}")
-            if not np.all(np.isfinite(resid)):
-                raise ValueError("resid must be finite")
-            object.__setattr__(self, "resid", resid)
-        if self.population is not None:
-            pop = np.asarray(self.population, dtype=bool)
-            if pop.shape != (loss.shape[1],) or not pop.any():
-                raise ValueError(f"population must be a non-empty (N,) = ({loss.shape[1]},) mask")
-            object.__setattr__(self, "population", pop)
+        valid = np.ones(loss.shape, bool) if self.valid is None else np.asarray(self.valid, dtype=bool)
+        if valid.shape != loss.shape:
+            raise ValueError(f"valid {valid.shape} must be (M, N) = {loss.shape}")
+        _finite_where(loss, valid, "loss")
+        if np.any(loss[valid] < 0):
+            raise ValueError("loss must be >= 0")
+        set_ = object.__setattr__
+        set_(self, "loss", loss)
+        set_(self, "keep", keep)
+        set_(self, "valid", None if self.valid is None else valid)
+        m, n = loss.shape
+        for name in ("resid", "aug_loss"):
+            x = getattr(self, name)
+            if x is None:
+                continue
+            x = np.asarray(x, dtype=np.float64)
+            if x.ndim != 3 or x.shape[:2] != (m, n) or x.shape[2] < 1:
+                raise ValueError(f"{name} {x.shape} must be (M, N, D) with (M, N) = {(m, n)}")
+            _finite_where(x, valid, name)
+            set_(self, name, x)
+        if self.groups is not None:
+            g = np.asarray(self.groups)
+            if g.shape != (n,):
+                raise ValueError(f"groups {g.shape} must be ({n},)")
+            set_(self, "groups", g)
+        if self.pop_loss is not None:
+            z = np.asarray(self.pop_loss, dtype=np.float64)
+            if z.ndim != 2 or z.shape[0] != m or z.shape[1] < 1:
+                raise ValueError(f"pop_loss {z.shape} must be (M, Z) with M = {m}, Z >= 1")
+            if not np.all(np.isfinite(z)) or np.any(z < 0):
+                raise ValueError("pop_loss must be finite and >= 0")
+            set_(self, "pop_loss", z)
 
     @property
     def n_models(self) -> int:
@@ -84,29 +117,85 @@ class Signals:
     def n_examples(self) -> int:
         return int(self.loss.shape[1])
 
+    @property
+    def usable(self) -> np.ndarray:
+        """(M, N) bool: the entries an attack may read."""
+        return np.ones(self.loss.shape, bool) if self.valid is None else self.valid
+
+    def sides(self) -> tuple[np.ndarray, np.ndarray]:
+        """(IN, OUT) masks (M, N) of the usable entries."""
+        return self.keep & self.usable, ~self.keep & self.usable
+
     def select(self, models: np.ndarray | list[int]) -> Signals:
         """The signals of a subset of models (rows), same examples."""
         idx = np.asarray(models, dtype=np.int64)
-        resid = None if self.resid is None else self.resid[idx]
-        return Signals(loss=self.loss[idx], keep=self.keep[idx], resid=resid, population=self.population)
+
+        def rows(x: np.ndarray | None) -> np.ndarray | None:
+            return None if x is None else x[idx]
+
+        return Signals(loss=self.loss[idx], keep=self.keep[idx], resid=rows(self.resid),
+                       aug_loss=rows(self.aug_loss), groups=self.groups, pop_loss=rows(self.pop_loss),
+                       valid=rows(self.valid))
 
     def without(self, model: int) -> Signals:
         """All models except `model`."""
         return self.select([m for m in range(self.n_models) if m != model])
 
 
-def balanced_sides(keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(IN mask, OUT mask), each (K, N), with min(n_in, n_out) models per side for every example: the
-    lowest-index models of each side (reference models are exchangeable). An example with no model on
-    one side keeps all models of the other side (the attacks then fall back as documented)."""
-    keep = np.asarray(keep, dtype=bool)
-    n_in = keep.sum(axis=0)  # (K, N) -> (N,)
-    n_out = keep.shape[0] - n_in
-    n = np.minimum(n_in, n_out)
-    n_use = np.where(n > 0, n, np.maximum(n_in, n_out))[None]  # (N,) -> (1, N)
-    rank_in = np.cumsum(keep, axis=0)  # 1-based rank of each IN model among the example's IN models
-    rank_out = np.cumsum(~keep, axis=0)
-    return keep & (rank_in <= n_use), ~keep & (rank_out <= n_use)
+@dataclasses.dataclass(frozen=True, eq=False)
+class Query:
+    """What the attacker gets from the target model: its signals, never its keep row."""
+
+    loss: np.ndarray  # (N,)
+    resid: np.ndarray | None  # (N, D)
+    aug_loss: np.ndarray | None  # (N, A)
+    pop_loss: np.ndarray | None  # (Z,)
+
+    @classmethod
+    def of(cls, signals: Signals, target: int) -> Query:
+        def row(x: np.ndarray | None) -> np.ndarray | None:
+            return None if x is None else x[target]
+
+        return cls(loss=signals.loss[target], resid=row(signals.resid), aug_loss=row(signals.aug_loss),
+                   pop_loss=row(signals.pop_loss))
+
+
+def _rank_within(mask: np.ndarray, priority: np.ndarray) -> np.ndarray:
+    """(K, N) rank (0-based) of each masked entry by priority within its column; unmasked get K."""
+    order = np.argsort(np.where(mask, priority, np.inf), axis=0, kind="stable")  # (K, N)
+    rank = np.empty_like(order)
+    np.put_along_axis(rank, order, np.arange(mask.shape[0])[:, None], axis=0)  # (K,) -> (K, 1)
+    return np.where(mask, rank, mask.shape[0])
+
+
+def balance(refs: Signals, rng: np.random.Generator) -> Signals:
+    """The references with min(n_in, n_out) usable IN and OUT entries per example, chosen at random.
+
+    An example whose references are all on one side keeps none (attacks fall back to pooled fits).
+    Dropped entries get keep = False and NaN signals, so an attack that ignores `valid` fails loudly.
+    """
+    ins, outs = refs.sides()
+    h = np.minimum(ins.sum(axis=0), outs.sum(axis=0))[None]  # (K, N) -> (N,) -> (1, N)
+    if refs.groups is None:
+        priority = rng.random(refs.loss.shape)
+    else:
+        _, inverse = np.unique(refs.groups, return_inverse=True)
+        priority = rng.random((refs.n_models, int(inverse.max()) + 1))[:, inverse]  # (K, G) -> (K, N)
+    valid = (ins & (_rank_within(ins, priority) < h)) | (outs & (_rank_within(outs, priority) < h))
+
+    def masked(x: np.ndarray | None) -> np.ndarray | None:
+        if x is None:
+            return None
+        mask = valid if x.ndim == 2 else valid[..., None]  # (K, N) -> (K, N, 1)
+        return np.where(mask, x, np.nan)
+
+    return Signals(loss=masked(refs.loss), keep=refs.keep & valid, resid=masked(refs.resid),
+                   aug_loss=masked(refs.aug_loss), groups=refs.groups, pop_loss=refs.pop_loss, valid=valid)
+
+
+def balance_rng(n_models: int, target: int) -> np.random.Generator:
+    """The balancing stream of one (signals, target) pair."""
+    return np.random.default_rng([_BALANCE_SEED, n_models, target])
 
 
 class MiaAttack(abc.ABC):
@@ -126,9 +215,9 @@ class MiaAttack(abc.ABC):
         """How many reference models this configuration needs (may depend on the config)."""
         return self.min_references
 
-    def needs_resid(self) -> bool:
-        """Whether this configuration reads `Signals.resid`."""
-        return False
+    def requires(self) -> tuple[str, ...]:
+        """Optional signals (names in `OPTIONAL`) this configuration reads."""
+        return ()
 
     def score(self, signals: Signals, target: int) -> np.ndarray:
         """(N,) membership scores of every example for model `target`; never reads keep[target]."""
@@ -139,14 +228,16 @@ class MiaAttack(abc.ABC):
             raise ValueError(
                 f"{self.name} needs >= {self.references_needed()} reference models, got {refs.n_models}"
             )
-        if self.needs_resid() and signals.resid is None:
-            raise ValueError(f"{self.name} with this config needs residuals (Signals.resid)")
-        resid = None if signals.resid is None else signals.resid[target]
-        out = np.asarray(self._score(signals.loss[target], resid, refs), dtype=np.float64)
+        for name in self.requires():
+            if getattr(signals, name) is None:
+                raise ValueError(f"{self.name} with this config needs the {name!r} signals")
+        if self.references_needed() > 0:
+            refs = balance(refs, balance_rng(signals.n_models, target))
+        out = np.asarray(self._score(Query.of(signals, target), refs), dtype=np.float64)
         if out.shape != (signals.n_examples,) or not np.all(np.isfinite(out)):
             raise RuntimeError(f"{self.name} returned bad scores: shape {out.shape}, finite check failed")
         return out
 
     @abc.abstractmethod
-    def _score(self, loss: np.ndarray, resid: np.ndarray | None, refs: Signals) -> np.ndarray:
-        """Scores from the target's loss (N,), residuals (N, D) or None, and reference signals."""
+    def _score(self, query: Query, refs: Signals) -> np.ndarray:
+        """Scores from the target's query signals and the balanced reference signals."""

@@ -8,11 +8,19 @@ to the target's scores. The pseudo-targets therefore see one reference model few
 attack, a small conservative mismatch. AUC, TPR at low FPR and the ROC need no threshold choice and
 use the target's labels only as ground truth for scoring the attack.
 
+Uncertainty: every rate comes with a 95% percentile-bootstrap interval that resamples whole
+recordings (`attacks.stats.rate_intervals`), since a recording's windows, and its pooled scores from
+several leave-one-out targets, are correlated. The sample sizes are reported as pooled units
+(`n_members`, `n_nonmembers`) and distinct recordings (`n_member_recordings`,
+`n_nonmember_recordings`). `fpr_min` = 1 / n_nonmembers is the smallest FPR the sample resolves;
+a TPR at an FPR below it is NaN (reported as n/a), and `tpr_at_fpr_min` is the TPR there.
+
 Recording level: window scores (and membership) are averaged per recording (`groups`); membership
 must then be constant within a recording (recording-level IN/OUT splits), else ValueError.
 """
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import numpy as np
@@ -22,6 +30,7 @@ from attacks.stats import (
     aggregate,
     auc,
     balanced_accuracy_of,
+    rate_intervals,
     roc_curve,
     threshold_balanced_accuracy,
     tpr_at_fpr,
@@ -57,84 +66,138 @@ def _group(scores: np.ndarray, labels: np.ndarray, groups: np.ndarray) -> tuple[
     return g_scores, g_frac > 0.5
 
 
-def _metrics(
-    scores: np.ndarray, labels: np.ndarray, pred: np.ndarray, fprs: Sequence[float], alpha: float
-) -> dict:
-    """Threshold-free metrics of (scores, labels), plus balanced accuracy of the given predictions."""
-    fpr, tpr, _ = roc_curve(scores, labels)
-    out: dict = {
-        "auc": auc(scores, labels),
-        "success": balanced_accuracy_of(pred, labels),
-        "advantage": float(np.max(np.abs(tpr - fpr))),
-        "n_members": int(labels.sum()),
-        "n_nonmembers": int((~labels).sum()),
-        "resolvable_fpr": 1.0 / int((~labels).sum()),
-        "fpr": fpr,
-        "tpr": tpr,
-    }
-    for f in fprs:
-        out[f"tpr_at_{f:g}_fpr"] = tpr_at_fpr(scores, labels, f, alpha)
-    return out
+@dataclasses.dataclass(frozen=True, eq=False)
+class Scored:
+    """One level of one target: scores, labels, the recording of each unit, and the shadow choices."""
+
+    scores: np.ndarray
+    labels: np.ndarray
+    units: np.ndarray  # (U,) recording (bootstrap group) of each scored unit
+    threshold: float
+    shadow_success: float
+    shadow_auc: float
 
 
-def _levels(
-    attack: MiaAttack, signals: Signals, target: int, groups: np.ndarray | None, n_pseudo: int
-) -> dict[str, tuple[np.ndarray, np.ndarray, float, float]]:
-    """Per level: target scores, target labels, shadow-chosen threshold, its shadow balanced accuracy."""
+def _with_groups(signals: Signals, groups: np.ndarray | None) -> Signals:
+    if groups is None:
+        return signals
+    groups = np.asarray(groups)
+    if groups.shape != (signals.n_examples,):
+        raise ValueError(f"groups {groups.shape} must be ({signals.n_examples},)")
+    return dataclasses.replace(signals, groups=groups)
+
+
+def score_levels(attack: MiaAttack, signals: Signals, target: int, n_pseudo: int) -> dict[str, Scored]:
+    """Per level ("window", and "recording" when signals carry groups): the target's scores and
+    labels, the shadow-chosen threshold, and the shadow pool's balanced accuracy and AUC there."""
     scores, labels = attack.score(signals, target), signals.keep[target]
     pseudo = shadow_scores(attack, signals, target, n_pseudo)
-    levels = {"window": ((scores, labels), pseudo)}
+    groups = signals.groups
+    units = np.arange(signals.n_examples) if groups is None else groups
+    levels = {"window": ((scores, labels, units), pseudo)}
     if groups is not None:
-        groups = np.asarray(groups)
-        if groups.shape != (signals.n_examples,):
-            raise ValueError(f"groups {groups.shape} must be ({signals.n_examples},)")
-        levels["recording"] = (_group(scores, labels, groups), [_group(s, y, groups) for s, y in pseudo])
+        g_s, g_y = _group(scores, labels, groups)
+        levels["recording"] = ((g_s, g_y, np.unique(groups)), [_group(s, y, groups) for s, y in pseudo])
     out = {}
-    for level, ((s, y), shadow) in levels.items():
+    for level, ((s, y, u), shadow) in levels.items():
         sh_s = np.concatenate([p[0] for p in shadow])
         sh_y = np.concatenate([p[1] for p in shadow])
         thr = threshold_balanced_accuracy(sh_s, sh_y)
-        out[level] = (s, y, thr, balanced_accuracy_of(sh_s >= thr, sh_y))
+        out[level] = Scored(s, y, u, thr, balanced_accuracy_of(sh_s >= thr, sh_y), auc(sh_s, sh_y))
+    return out
+
+
+def metrics(scores: np.ndarray, labels: np.ndarray, pred: np.ndarray, units: np.ndarray, *,
+            fprs: Sequence[float], n_boot: int, alpha: float, rng: np.random.Generator) -> dict:
+    """Threshold-free metrics of (scores, labels), balanced accuracy of `pred`, sample sizes, and
+    recording-bootstrap intervals of every rate."""
+    fpr, tpr, _ = roc_curve(scores, labels)
+    n_neg = int((~labels).sum())
+    fpr_min = 1.0 / n_neg
+    ci = rate_intervals(scores, labels, pred, units, fprs=(*fprs, fpr_min), n_boot=n_boot, alpha=alpha, rng=rng)
+    out: dict = {
+        "auc": auc(scores, labels), "auc_lo": ci["auc"][0], "auc_hi": ci["auc"][1],
+        "success": balanced_accuracy_of(pred, labels), "success_lo": ci["success"][0],
+        "success_hi": ci["success"][1],
+        "advantage": float(np.max(np.abs(tpr - fpr))),
+        "n_members": int(labels.sum()), "n_nonmembers": n_neg,
+        "n_member_recordings": int(np.unique(units[labels]).size),
+        "n_nonmember_recordings": int(np.unique(units[~labels]).size),
+        "fpr_min": fpr_min,
+        "fpr": fpr, "tpr": tpr,
+    }
+    for f in (*fprs, fpr_min):
+        key = "tpr_at_fpr_min" if f == fpr_min else f"tpr_at_{f:g}_fpr"
+        point = tpr_at_fpr(scores, labels, f, alpha)
+        resolved = f >= fpr_min
+        lo, hi = ci[f"tpr_at_{f:g}"]
+        out[key] = {"tpr": point["tpr"] if resolved else float("nan"), "lo": lo if resolved else float("nan"),
+                    "hi": hi if resolved else float("nan"), "threshold": point["threshold"],
+                    "fpr": point["fpr"], "resolvable_fpr": fpr_min}
     return out
 
 
 def evaluate_attack(
     attack: MiaAttack, signals: Signals, target: int, *, groups: np.ndarray | None = None,
-    n_pseudo: int = 4, fprs: Sequence[float] = DEFAULT_FPRS, alpha: float = 0.05,
+    n_pseudo: int = 4, fprs: Sequence[float] = DEFAULT_FPRS, alpha: float = 0.05, n_boot: int = 1000,
+    seed: int = 0,
 ) -> dict:
     """Metrics of `attack` against model `target`: {"window": {...}, "recording": {...} if groups}.
 
-    Each level has auc, success (balanced accuracy at the shadow-chosen threshold), threshold,
-    shadow_success, advantage, tpr_at_<fpr>_fpr dicts (tpr, lo, hi, threshold, fpr, resolvable_fpr),
-    counts, and the ROC arrays fpr, tpr.
+    Each level has the keys of `metrics` plus threshold, shadow_success and shadow_auc.
     """
+    signals = _with_groups(signals, groups)
     out: dict = {"attack": attack.name, "target": int(target)}
-    for level, (s, y, thr, sh_ba) in _levels(attack, signals, target, groups, n_pseudo).items():
-        out[level] = {**_metrics(s, y, s >= thr, fprs, alpha), "threshold": thr, "shadow_success": sh_ba}
+    for i, (level, sc) in enumerate(score_levels(attack, signals, target, n_pseudo).items()):
+        rng = np.random.default_rng([seed, i])
+        out[level] = {**metrics(sc.scores, sc.labels, sc.scores >= sc.threshold, sc.units, fprs=fprs,
+                                n_boot=n_boot, alpha=alpha, rng=rng),
+                      "threshold": sc.threshold, "shadow_success": sc.shadow_success, "shadow_auc": sc.shadow_auc}
     return out
 
 
 def leave_one_out(
     attack: MiaAttack, signals: Signals, targets: Sequence[int], groups: np.ndarray | None = None, *,
-    n_pseudo: int = 4, fprs: Sequence[float] = DEFAULT_FPRS, alpha: float = 0.05,
+    n_pseudo: int = 4, fprs: Sequence[float] = DEFAULT_FPRS, alpha: float = 0.05, n_boot: int = 1000,
+    seed: int = 0,
 ) -> dict:
     """The same metrics with scores and labels pooled over several target models.
 
     Each target keeps its own shadow-chosen threshold (its shadows exclude it); "success" is the
-    balanced accuracy of the pooled predictions. Costs (1 + n_pseudo) attack runs per target.
+    balanced accuracy of the pooled predictions. The bootstrap resamples recordings, each carrying
+    its scores from every target. Costs (1 + n_pseudo) attack runs per target.
     """
     if len(targets) == 0 or len(set(targets)) != len(targets):
         raise ValueError(f"targets must be distinct and non-empty, got {list(targets)}")
-    per_target = [_levels(attack, signals, int(t), groups, n_pseudo) for t in targets]
+    signals = _with_groups(signals, groups)
+    per_target = [score_levels(attack, signals, int(t), n_pseudo) for t in targets]
     out: dict = {"attack": attack.name, "targets": [int(t) for t in targets]}
-    for level in per_target[0]:
+    for i, level in enumerate(per_target[0]):
         rows = [pt[level] for pt in per_target]
-        s = np.concatenate([r[0] for r in rows])
-        y = np.concatenate([r[1] for r in rows])
-        pred = np.concatenate([r[0] >= r[2] for r in rows])
+        s = np.concatenate([r.scores for r in rows])
+        y = np.concatenate([r.labels for r in rows])
+        u = np.concatenate([r.units for r in rows])
+        pred = np.concatenate([r.scores >= r.threshold for r in rows])
+        rng = np.random.default_rng([seed, i])
         out[level] = {
-            **_metrics(s, y, pred, fprs, alpha),
-            "thresholds": [float(r[2]) for r in rows],
-            "shadow_success": float(np.mean([r[3] for r in rows])),
+            **metrics(s, y, pred, u, fprs=fprs, n_boot=n_boot, alpha=alpha, rng=rng),
+            "thresholds": [float(r.threshold) for r in rows],
+            "shadow_success": float(np.mean([r.shadow_success for r in rows])),
+            "shadow_auc": float(np.mean([r.shadow_auc for r in rows])),
         }
+    return out
+
+
+def selection_auc(attack: MiaAttack, signals: Signals, exclude: Sequence[int], pseudo: Sequence[int]) -> dict:
+    """Per level, the AUC of `attack` pooled over the models `pseudo` playing target, with the models
+    in `exclude` removed from the signals entirely (their keep rows are never read): the statistic on
+    which the headline attack is chosen without the labels of the scored targets."""
+    keepers = [m for m in range(signals.n_models) if m not in set(exclude)]
+    sub = signals.select(keepers)
+    pos = [keepers.index(p) for p in pseudo]
+    runs = [(attack.score(sub, p), sub.keep[p]) for p in pos]
+    out = {"window": auc(np.concatenate([s for s, _ in runs]), np.concatenate([y for _, y in runs]))}
+    if signals.groups is not None:
+        rec = [_group(s, y, signals.groups) for s, y in runs]
+        out["recording"] = auc(np.concatenate([s for s, _ in rec]), np.concatenate([y for _, y in rec]))
     return out

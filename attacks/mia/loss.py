@@ -11,7 +11,7 @@ import dataclasses
 
 import numpy as np
 
-from attacks.mia.base import MiaAttack, MiaConfig, Signals
+from attacks.mia.base import MiaAttack, MiaConfig, Query, Signals
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -24,5 +24,5 @@ class Loss(MiaAttack):
     config_cls = LossConfig
     min_references = 0
 
-    def _score(self, loss: np.ndarray, resid: np.ndarray | None, refs: Signals) -> np.ndarray:
-        return -loss
+    def _score(self, query: Query, refs: Signals) -> np.ndarray:
+        return -query.loss

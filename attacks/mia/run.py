@@ -1,12 +1,18 @@
 """Membership inference on a model bank: every registered attack, window and recording level.
 
 docs/methods.md section 2. `run_family` is the family's entry point. The bank's signals
-(attacks/bank.py) become `attacks.mia.base.Signals`; each attack in `MiaRunConfig.attacks` is
-evaluated against the target (model 0) and, leave-one-out, against the first `loo_targets` models
-with the scores pooled ("pooled" rows). The headline numbers of the table are the pooled ones at
-`headline_level` for the attack with the highest pooled AUC there (the auditor reports the strongest
-attack it ran; the success threshold itself is always chosen on shadow models only, see
-attacks/mia/evaluate.py).
+(attacks/bank.py: losses, residuals, yaw-query losses, held-out population losses) become
+`attacks.mia.base.Signals`; each attack in `MiaRunConfig.attacks` is evaluated against the target
+(model 0) and, leave-one-out, against the first `loo_targets` models with the scores pooled
+("pooled" rows), every rate with a recording-bootstrap interval (attacks/mia/evaluate.py).
+
+The headline attack of the table is never chosen on the scored targets' labels. With
+`headline = "auto"` it is the attack with the highest AUC at `headline_level` when the models that
+are *not* leave-one-out targets play target in turn (the real target removed from the signals,
+the other models as references): the same kind of shadow evaluation that picks thresholds, on
+models whose scores are not in the headline. Without such models (a bank no larger than
+`loo_targets`) the threshold pseudo-targets of model 0 are used and the rule says so. A fixed
+registry key in `headline` skips the choice. Every attack's numbers stay in results.jsonl.
 """
 from __future__ import annotations
 
@@ -17,7 +23,7 @@ import numpy as np
 
 from attacks.bank import Bank, BankSignals, FamilyResult, compute_signals
 from attacks.mia.base import Signals
-from attacks.mia.evaluate import evaluate_attack, leave_one_out
+from attacks.mia.evaluate import evaluate_attack, leave_one_out, selection_auc
 from attacks.mia.registry import MIA_ATTACKS
 from core import schema
 from core.config import Config, require
@@ -30,13 +36,20 @@ LEVELS = ("window", "recording")
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class MiaRunConfig(Config):
     """attacks: registry keys to run; loo_targets: models that play target in turn (pooled);
-    n_pseudo: shadow models playing target to choose thresholds; attack_settings: key -> config dict."""
+    n_pseudo: shadow models playing target to choose thresholds; headline: "auto" (chosen on shadow
+    models) or a registry key fixed in advance; queries: yaw queries per window (1: none);
+    population: compute held-out population signals; n_boot: bootstrap resamples per rate;
+    attack_settings: key -> config dict."""
 
-    attacks: tuple[str, ...] = ("loss", "shadow", "lira", "rmia")
+    attacks: tuple[str, ...] = ("loss", "shadow", "lira", "lira_rec", "rmia")
     loo_targets: int = 4
     n_pseudo: int = 4
+    headline: str = "auto"
     headline_level: str = "recording"
     use_resid: bool = True
+    queries: int = 4
+    population: bool = True
+    n_boot: int = 1000
     attack_settings: dict = dataclasses.field(default_factory=dict)
 
     def validate(self) -> None:
@@ -45,15 +58,22 @@ class MiaRunConfig(Config):
         require(self.loo_targets >= 1, self, "loo_targets", self.loo_targets, "must be >= 1")
         require(self.n_pseudo >= 1, self, "n_pseudo", self.n_pseudo, "must be >= 1")
         require(self.headline_level in LEVELS, self, "headline_level", self.headline_level, f"one of {LEVELS}")
+        require(self.headline == "auto" or self.headline in self.attacks, self, "headline", self.headline,
+                f"'auto' or one of the configured attacks {list(self.attacks)}")
+        require(1 <= self.queries <= 64, self, "queries", self.queries, "must be in 1..64")
+        require(self.n_boot >= 100, self, "n_boot", self.n_boot, "must be >= 100 for a 95% interval")
         for name, settings in self.attack_settings.items():
             require(name in MIA_ATTACKS, self, "attack_settings", name, f"unknown attack; known {sorted(MIA_ATTACKS)}")
             MIA_ATTACKS[name].config_cls.from_dict(settings)
 
 
 def _summary(m: dict[str, Any]) -> dict[str, float]:
-    out = {k: float(m[k]) for k in ("auc", "success", "advantage", "n_members", "n_nonmembers",
-                                    "resolvable_fpr", "shadow_success")}
-    for key, label in (("tpr_at_0.01_fpr", "tpr_1pct"), ("tpr_at_0.001_fpr", "tpr_01pct")):
+    keys = ("auc", "auc_lo", "auc_hi", "success", "success_lo", "success_hi", "advantage", "n_members",
+            "n_nonmembers", "n_member_recordings", "n_nonmember_recordings", "fpr_min", "shadow_success",
+            "shadow_auc")
+    out = {k: float(m[k]) for k in keys}
+    for key, label in (("tpr_at_0.01_fpr", "tpr_1pct"), ("tpr_at_0.001_fpr", "tpr_01pct"),
+                       ("tpr_at_fpr_min", "tpr_at_fpr_min")):
         t = m[key]
         out.update({label: float(t["tpr"]), f"{label}_lo": float(t["lo"]), f"{label}_hi": float(t["hi"])})
     return out
@@ -62,49 +82,72 @@ def _summary(m: dict[str, Any]) -> dict[str, float]:
 @dataclasses.dataclass(frozen=True, eq=False)
 class MiaResult:
     """numbers[(attack, scope, level)] = summary dict; scope "target" or "pooled". roc[(attack, level)]
-    = (fpr, tpr) pooled arrays. best = headline attack name."""
+    = (fpr, tpr) pooled arrays. best = headline attack name, chosen by `rule`; selection[attack] = the
+    AUC it was chosen on (empty when fixed in advance)."""
 
     numbers: dict[tuple[str, str, str], dict[str, float]]
     roc: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]]
     best: str
     level: str
+    rule: str
+    selection: dict[str, float]
 
     def headline(self) -> dict[str, float]:
         return self.numbers[(self.best, "pooled", self.level)]
 
 
+def _signals(bank: BankSignals, cfg: MiaRunConfig) -> Signals:
+    return Signals(loss=bank.loss, keep=bank.keep, resid=bank.resid if cfg.use_resid else None,
+                   aug_loss=bank.aug_loss, groups=bank.groups, pop_loss=bank.pop_loss)
+
+
 def run_mia(bank: BankSignals, cfg: MiaRunConfig) -> MiaResult:
-    """Evaluate every configured attack on the bank's signals."""
-    signals = Signals(loss=bank.loss, keep=bank.keep, resid=bank.resid if cfg.use_resid else None)
-    targets = list(range(min(cfg.loo_targets, signals.n_models)))
+    """Evaluate every configured attack on the bank's signals and choose the headline attack."""
+    signals = _signals(bank, cfg)
+    m = signals.n_models
+    targets = list(range(min(cfg.loo_targets, m)))
     numbers: dict[tuple[str, str, str], dict[str, float]] = {}
     roc: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
+    selection: dict[str, float] = {}
+    spare = list(range(len(targets), m))  # models whose scores are not in the pooled numbers
     for name in cfg.attacks:
         cls = MIA_ATTACKS[name]
         attack = cls(cls.config_cls.from_dict(cfg.attack_settings.get(name, {})))
-        n_pseudo = min(cfg.n_pseudo, signals.n_models - 1 - attack.references_needed())
+        n_pseudo = min(cfg.n_pseudo, m - 1 - attack.references_needed())
         if n_pseudo < 1:
             raise ConfigError(f"MIA attack {name!r} needs more shadow models; raise --shadows")
+        pick = spare or list(range(1, 1 + n_pseudo))
         try:
-            one = evaluate_attack(attack, signals, 0, groups=bank.groups, n_pseudo=n_pseudo)
-            pooled = leave_one_out(attack, signals, targets, bank.groups, n_pseudo=n_pseudo)
+            one = evaluate_attack(attack, signals, 0, n_pseudo=n_pseudo, n_boot=cfg.n_boot)
+            pooled = leave_one_out(attack, signals, targets, n_pseudo=n_pseudo, n_boot=cfg.n_boot)
+            if cfg.headline == "auto":
+                selection[name] = selection_auc(attack, signals, [0], pick)[cfg.headline_level]
         except ValueError as exc:  # too few shadow models on one side of some example
-            raise ConfigError(f"MIA attack {name!r} cannot run on {signals.n_models} models ({exc}); "
-                              "raise --shadows") from exc
+            raise ConfigError(f"MIA attack {name!r} cannot run on {m} models ({exc}); raise --shadows") from exc
         for level in LEVELS:
             numbers[(name, "target", level)] = _summary(one[level])
             numbers[(name, "pooled", level)] = {**_summary(pooled[level]), "n_targets": float(len(targets))}
             roc[(name, level)] = (pooled[level]["fpr"], pooled[level]["tpr"])
-    best = max(cfg.attacks, key=lambda a: numbers[(a, "pooled", cfg.headline_level)]["auc"])
-    return MiaResult(numbers, roc, best, cfg.headline_level)
+    if cfg.headline != "auto":
+        best, rule = cfg.headline, "fixed in the config"
+    else:
+        best = max(cfg.attacks, key=lambda a: selection[a])
+        rule = (f"highest {cfg.headline_level} AUC on models {pick} playing target (not scored)" if spare else
+                f"highest {cfg.headline_level} AUC on model 0's threshold pseudo-targets {pick}, which are "
+                "also scored leave-one-out targets: the bank has no spare model")
+    return MiaResult(numbers, roc, best, cfg.headline_level, rule, selection)
 
 
 def run_family(bank: Bank, cfg: MiaRunConfig) -> FamilyResult:
     """The family's entry point: every attack x scope x level, the headline ('mia.best'), ROC arrays."""
-    signals = compute_signals(bank.models, bank.windows, bank.splits, cache=bank.cache, key=bank.key)
+    signals = compute_signals(bank.models, bank.windows, bank.splits, cache=bank.cache, key=bank.key,
+                              n_queries=cfg.queries, population=cfg.population)
     result = run_mia(signals, cfg)
     out = [Measure(schema.mia_component(a, scope, level), k, v)
            for (a, scope, level), nums in result.numbers.items() for k, v in nums.items()]
     out += [Measure(schema.MIA_BEST, k, v) for k, v in result.headline().items()]
-    out += [Measure(schema.MIA_BEST, "attack", result.best), Measure(schema.MIA_BEST, "level", result.level)]
+    out += [Measure(schema.MIA_BEST, "attack", result.best), Measure(schema.MIA_BEST, "level", result.level),
+            Measure(schema.MIA_BEST, "rule", result.rule)]
+    out += [Measure(schema.mia_component(a, "selection", result.level), "auc", v)
+            for a, v in result.selection.items()]
     return FamilyResult(out, {schema.ARRAY_ROC: result.roc})

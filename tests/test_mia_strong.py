@@ -1,0 +1,187 @@
+"""The stronger membership attacks and the honesty of the MIA numbers (issue: intervals, resolution,
+no choice with the target's labels, balanced references).
+
+Known-answer tests on synthetic signals: augmented LiRA queries average out per-query noise, the
+recording-level LiRA reaches the analytic AUC of a recording mean, RMIA with a held-out population
+scores non-members uniformly; null tests: an attack reading only the references' keep matrix is at
+chance after balancing (and far from it without); recording-bootstrap intervals cover the truth on
+clustered data where a window bootstrap does not; low-FPR rates are n/a when unresolvable; the
+headline attack does not move when the scored targets' labels are inverted.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from attacks.bank import BankSignals
+from attacks.mia.base import MiaAttack, MiaConfig, Query, Signals
+from attacks.mia.evaluate import leave_one_out, metrics
+from attacks.mia.lira import Lira, LiraConfig
+from attacks.mia.lira_rec import LiraRec, LiraRecConfig
+from attacks.mia.rmia import Rmia, RmiaConfig
+from attacks.mia.run import MiaRunConfig, run_mia
+from attacks.stats import auc
+from core.errors import ConfigError
+
+
+def balanced_keep(m: int, n_rec: int, rng: np.random.Generator) -> np.ndarray:
+    """The harness's design: every recording in exactly m // 2 of the m models."""
+    order = rng.uniform(size=(m, n_rec)).argsort(axis=0).argsort(axis=0)  # (M, R)
+    return order < m // 2
+
+
+def grouped(m: int = 8, n_rec: int = 200, per: int = 10, delta: float = 0.1, noise: float = 0.3,
+            queries: int = 4, seed: int = 0) -> Signals:
+    """phi = -log loss = difficulty_r + delta keep + noise per (model, window, query); balanced keep."""
+    rng = np.random.default_rng(seed)
+    keep = np.repeat(balanced_keep(m, n_rec, rng), per, axis=1)  # (M, R) -> (M, N)
+    n = n_rec * per
+    base = rng.normal(size=n_rec).repeat(per) + 0.3 * rng.normal(size=n)  # (N,)
+    phi = base[None, :, None] + delta * keep[..., None] + noise * rng.normal(size=(m, n, queries))
+    aug = np.exp(-phi)  # (M, N, A)
+    pop = np.exp(-(rng.normal(size=400)[None] + noise * rng.normal(size=(m, 400))))  # (M, Z)
+    return Signals(loss=aug[..., 0], keep=keep, aug_loss=aug, groups=np.arange(n) // per, pop_loss=pop)
+
+
+# -- reference balancing -------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class KeepOnlyConfig(MiaConfig):
+    """No settings."""
+
+
+class KeepOnly(MiaAttack):
+    """Reads nothing but the references' keep matrix: how many are IN, and which ones."""
+
+    name = "keep_only"
+    config_cls = KeepOnlyConfig
+
+    def _score(self, query: Query, refs: Signals) -> np.ndarray:
+        weights = 1.0 + np.arange(refs.n_models)[:, None] / 100.0  # (K,) -> (K, 1): pattern, then count
+        return (refs.keep * weights).sum(axis=0)
+
+
+def test_an_attack_reading_only_the_reference_keep_matrix_is_at_chance() -> None:
+    rng = np.random.default_rng(0)
+    m, n_rec = 8, 1500
+    sig = Signals(loss=np.ones((m, n_rec)), keep=balanced_keep(m, n_rec, rng), groups=np.arange(n_rec))
+    targets = [0, 1, 2, 3]
+    s = np.concatenate([KeepOnly().score(sig, t) for t in targets])
+    y = np.concatenate([sig.keep[t] for t in targets])
+    # 6000 pooled scores: the sd of a null AUC is about 0.008; tolerance 0.03 (about 4 sd)
+    assert abs(auc(s, y) - 0.5) < 0.03
+    # without balancing the same statistic is a near-perfect (inverted) membership oracle
+    raw = np.concatenate([KeepOnly()._score(Query.of(sig, t), sig.without(t)) for t in targets])
+    assert auc(raw, y) < 0.1
+
+
+# -- augmented queries, recording level, held-out population ----------------------------------------
+def test_augmented_queries_average_out_query_noise() -> None:
+    sig = grouped(m=64, delta=0.25, noise=0.5, seed=1)  # 64 models: little fitting error
+    y = sig.keep[0]
+    single = auc(Lira(LiraConfig(queries="single")).score(sig, 0), y)
+    per_query = auc(Lira(LiraConfig(queries="per_query")).score(sig, 0), y)
+    multi = auc(Lira(LiraConfig(queries="multivariate")).score(sig, 0), y)
+    # window-level signal delta against query noise 0.5 (1 query) or 0.5 / 2 (mean of 4): analytic
+    # AUCs Phi(0.25 / (0.5 sqrt 2)) = 0.64 and Phi(0.25 / (0.25 sqrt 2)) = 0.76, less a little fitting
+    # error; 2000 windows: the sd of an AUC is about 0.012, tolerance 0.04
+    assert single < per_query - 0.05 and single < multi - 0.05
+    assert abs(single - stats.norm.cdf(0.25 / (0.5 * np.sqrt(2)))) < 0.04
+    assert abs(per_query - stats.norm.cdf(0.25 / (0.25 * np.sqrt(2)))) < 0.04
+    with pytest.raises(ValueError, match="aug_loss"):
+        Lira(LiraConfig(queries="per_query")).score(dataclasses.replace(sig, aug_loss=None), 0)
+
+
+def test_recording_level_lira_reaches_the_analytic_auc_of_a_recording_mean() -> None:
+    per, delta, noise = 10, 0.1, 0.3
+    sig = grouped(m=64, per=per, delta=delta, noise=noise, queries=1, seed=2)
+    sig = dataclasses.replace(sig, aug_loss=None)
+    res = leave_one_out(LiraRec(), sig, [0, 1, 2, 3], n_pseudo=2, n_boot=200)["recording"]
+    # the recording mean of phi has noise sd noise / sqrt(per) and a shift delta for members
+    want = stats.norm.cdf(delta / (np.sqrt(2) * noise / np.sqrt(per)))  # 0.77
+    assert abs(res["auc"] - want) < 0.04, (res["auc"], want)  # 800 pooled recordings: sd about 0.02
+    window_then_mean = leave_one_out(Lira(), sig, [0, 1, 2, 3], n_pseudo=2, n_boot=200)["recording"]
+    assert res["auc"] > window_then_mean["auc"] - 0.02
+    with pytest.raises(ValueError, match="recording-level membership"):
+        mixed = dataclasses.replace(sig, groups=np.arange(sig.n_examples) // (per + 3))
+        LiraRec().score(mixed, 0)
+    with pytest.raises(ValueError, match="groups"):
+        LiraRec().score(dataclasses.replace(sig, groups=None), 0)
+    off = LiraRec(LiraRecConfig(mode="offline")).score(sig, 0)
+    assert auc(off, sig.keep[0]) > 0.7
+
+
+def test_rmia_with_a_heldout_population_scores_nonmembers_uniformly() -> None:
+    sig = grouped(n_rec=300, per=1, delta=0.4, noise=0.3, seed=3)
+    y = sig.keep[0]
+    held = Rmia(RmiaConfig(population="heldout")).score(sig, 0)
+    pool = Rmia(RmiaConfig(population="pool")).score(sig, 0)
+    # a non-member's ratio is distributed like a population point's: its score ~ U(0, 1)
+    assert abs(held[~y].mean() - 0.5) < 0.06
+    assert auc(held, y) > 0.7 and abs(auc(held, y) - auc(pool, y)) < 0.05
+    with pytest.raises(ValueError, match="pop_loss"):
+        Rmia(RmiaConfig(population="heldout")).score(dataclasses.replace(sig, pop_loss=None), 0)
+
+
+# -- intervals and resolution --------------------------------------------------------------------------
+def test_recording_bootstrap_covers_the_null_where_a_window_bootstrap_does_not() -> None:
+    rng = np.random.default_rng(4)
+    n_rec, per, trials = 40, 10, 60
+    cover_rec = cover_win = 0
+    for _ in range(trials):
+        g = np.arange(n_rec * per) // per
+        y = np.repeat(rng.random(n_rec) < 0.5, per)
+        if y.all() or not y.any():
+            y[:per] = ~y[:per]
+        s = np.repeat(rng.normal(size=n_rec), per) + 0.3 * rng.normal(size=n_rec * per)  # no signal
+        for units, hit in ((g, "rec"), (np.arange(g.size), "win")):
+            r = metrics(s, y, s > 0, units, fprs=(0.01,), n_boot=200, alpha=0.05, rng=rng)
+            inside = r["auc_lo"] <= 0.5 <= r["auc_hi"]
+            cover_rec += inside and hit == "rec"
+            cover_win += inside and hit == "win"
+    assert cover_rec / trials >= 0.85  # nominal 0.95, 60 trials
+    assert cover_win / trials <= 0.6  # windows of a recording are not independent
+
+
+def test_low_fpr_rates_are_nan_where_the_sample_cannot_resolve_them() -> None:
+    rng = np.random.default_rng(5)
+    for n_neg, resolved in ((60, False), (150, True)):
+        y = np.r_[np.ones(100, bool), np.zeros(n_neg, bool)]
+        s = rng.normal(size=y.size) + 2 * y
+        r = metrics(s, y, s > 1, np.arange(y.size), fprs=(0.01, 0.001), n_boot=200, alpha=0.05, rng=rng)
+        assert r["fpr_min"] == pytest.approx(1 / n_neg)
+        assert np.isnan(r["tpr_at_0.001_fpr"]["tpr"])
+        assert np.isnan(r["tpr_at_0.01_fpr"]["tpr"]) != resolved
+        assert 0 <= r["tpr_at_fpr_min"]["lo"] <= r["tpr_at_fpr_min"]["tpr"] <= r["tpr_at_fpr_min"]["hi"] <= 1
+        assert r["n_nonmembers"] == n_neg == r["n_nonmember_recordings"]
+
+
+# -- the headline choice ---------------------------------------------------------------------------------
+def _bank(sig: Signals) -> BankSignals:
+    resid = np.zeros((*sig.loss.shape, 2))
+    return BankSignals(np.arange(sig.n_examples), sig.groups, sig.loss, resid, sig.keep,
+                       aug_loss=sig.aug_loss, pop_loss=sig.pop_loss)
+
+
+def test_headline_is_chosen_on_unscored_models_without_the_target_labels() -> None:
+    sig = grouped(n_rec=120, per=5, delta=0.15, noise=0.3, seed=6)
+    cfg = MiaRunConfig(attacks=("loss", "lira", "lira_rec"), loo_targets=5, n_pseudo=2, n_boot=100,
+                       use_resid=False)
+    res = run_mia(_bank(sig), cfg)
+    assert res.best == max(res.selection, key=res.selection.get) and "models [5, 6, 7]" in res.rule
+    keep = sig.keep.copy()
+    keep[0] = ~keep[0]  # invert the real target's labels: the choice must not move
+    flipped = run_mia(_bank(dataclasses.replace(sig, keep=keep)), cfg)
+    assert flipped.selection == res.selection and flipped.best == res.best
+    assert flipped.numbers[("lira", "target", "recording")]["auc"] == pytest.approx(
+        1 - res.numbers[("lira", "target", "recording")]["auc"])  # ...while the scored numbers do
+    head = res.headline()
+    rec_keep = sig.keep[:5, ::5]  # (5, N) -> (5, R): one column per recording
+    assert head["n_nonmembers"] == (~rec_keep).sum() and head["n_nonmember_recordings"] == 120
+    assert head["auc_lo"] <= head["auc"] <= head["auc_hi"]
+    fixed = run_mia(_bank(sig), dataclasses.replace(cfg, headline="loss"))
+    assert fixed.best == "loss" and fixed.rule == "fixed in the config" and not fixed.selection
+    with pytest.raises(ConfigError, match="headline"):
+        MiaRunConfig(attacks=("loss",), headline="lira")
