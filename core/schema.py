@@ -90,7 +90,8 @@ COLUMNS = ["defense", "eps_target", "delta", "guarantee", "privacy_unit", "eps_c
            "eps_lb_onerun", "eps_lb_onerun_max", "eps_lb_step", "eps_lb_step_max", "eps_lb_step_gdp",
            "verdict_onerun", "verdict_step", "mia_attack", "mia_success", "mia_success_lo", "mia_success_hi",
            "mia_auc", "mia_auc_lo", "mia_auc_hi", "mia_tpr_1pct", "mia_tpr_1pct_lo", "mia_tpr_1pct_hi",
-           "mia_tpr_01pct", "mia_fpr_min", "mia_nonmembers", "mia_nonmember_recordings", "gia_similarity", "gia_success", "tra_success",
+           "mia_tpr_01pct", "mia_fpr_min", "mia_nonmembers", "mia_nonmember_recordings", "gia_similarity",
+           "gia_success", "tra_success",
            "tra_advantage", "ate", "rte", "vel_rmse", "seeds", "wall_s", "ate_naive", "model"]
 FRACTIONS = {"mia_success", "mia_success_lo", "mia_success_hi", "mia_tpr_1pct", "mia_tpr_1pct_lo",
              "mia_tpr_1pct_hi", "mia_tpr_01pct", "mia_fpr_min", "gia_success", "tra_success", "tra_advantage"}

@@ -42,7 +42,8 @@ def build_table(rows: list[Row]) -> list[dict[str, Cell]]:
             if col in out:
                 continue
             # NaN is "measured but undefined" (e.g. an unresolvable TPR): like results.jsonl's null
-            vals = [v for v in groups[key].get(col, []) if v is not None and not (isinstance(v, float) and math.isnan(v))]
+            vals = [v for v in groups[key].get(col, [])
+                    if v is not None and not (isinstance(v, float) and math.isnan(v))]
             out[col] = _mean(vals)
             if len(seeds[key]) > 1 and vals and all(isinstance(v, int | float) for v in vals):
                 m = float(sum(vals)) / len(vals)

@@ -141,7 +141,7 @@ def balanced_refs(sig: Signals, target: int) -> Signals:
 
 def slow_lira(sig: Signals, target: int, cfg: LiraConfig) -> np.ndarray:
     refs = balanced_refs(sig, target)
-    loss, keep = refs.loss, refs.keep
+    loss = refs.loss
     use_in, use_out = refs.sides()
     c = cfg.c * np.median(loss[use_out])
     phi, phi_t = -np.log(loss + c), -np.log(sig.loss[target] + c)

@@ -36,7 +36,8 @@ def test_csv_has_the_design_columns_in_order_and_fractions_in_unit_interval() ->
                 "eps_lb_onerun", "eps_lb_onerun_max", "eps_lb_step", "eps_lb_step_max", "eps_lb_step_gdp",
                 "verdict_onerun", "verdict_step", "mia_attack", "mia_success", "mia_success_lo", "mia_success_hi",
                 "mia_auc", "mia_auc_lo", "mia_auc_hi", "mia_tpr_1pct", "mia_tpr_1pct_lo", "mia_tpr_1pct_hi",
-                "mia_tpr_01pct", "mia_fpr_min", "mia_nonmembers", "mia_nonmember_recordings", "gia_similarity", "gia_success", "tra_success", "tra_advantage", "ate", "rte",
+                "mia_tpr_01pct", "mia_fpr_min", "mia_nonmembers", "mia_nonmember_recordings", "gia_similarity",
+                "gia_success", "tra_success", "tra_advantage", "ate", "rte",
                 "vel_rmse", "seeds", "wall_s"]
     assert header[:len(required)] == required == COLUMNS[:len(required)]
     table = build_table(golden_rows())

@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+
 from attacks.mia.base import MiaAttack, MiaConfig, Query, Signals
 from attacks.mia.gauss import VARIANCES, likelihood_ratio, mvn_ratio, relative_offset
 from core.config import require

@@ -36,9 +36,9 @@ from core.config import require
 class ShadowConfig(MiaConfig):
     """classifier: "gbdt" or "logistic". max_train_rows: cap on (model, example) training rows.
     c: offset of log(loss + c), relative to the median loss of the shadows. use_resid: add residual
-    features when residuals exist; use_aug: add yaw-query losses when they exist. max_iter: boosting iterations / solver iterations. n_threads: OpenMP /
-    BLAS threads while fitting (1 by default: oversubscribed shared cores slow boosting down a lot).
-    seed: randomness.
+    features when residuals exist; use_aug: add yaw-query losses when they exist. max_iter: boosting
+    iterations / solver iterations. n_threads: OpenMP / BLAS threads while fitting (1 by default:
+    oversubscribed shared cores slow boosting down a lot). seed: randomness.
     """
 
     classifier: str = "gbdt"
