@@ -99,8 +99,7 @@ FRACTIONS = {"mia_success", "mia_success_lo", "mia_success_hi", "mia_tpr_1pct", 
 INTERVALS = {"mia_success": ("mia_success_lo", "mia_success_hi"), "mia_auc": ("mia_auc_lo", "mia_auc_hi"),
              "mia_tpr_1pct": ("mia_tpr_1pct_lo", "mia_tpr_1pct_hi")}
 # columns that are n/a (not "not run") when the sample cannot resolve them: they need this column set
-RESOLVED_BY = {"mia_tpr_1pct": "mia_fpr_min", "mia_tpr_1pct_lo": "mia_fpr_min",
-               "mia_tpr_1pct_hi": "mia_fpr_min", "mia_tpr_01pct": "mia_fpr_min"}
+RESOLVED_BY = {"mia_tpr_1pct": "mia_fpr_min", "mia_tpr_01pct": "mia_fpr_min"}
 # the columns the CI gate tracks: every one fails when it rises. For the attack columns that means a
 # stronger attack; for mia_fpr_min, a smaller non-member sample (coarser FPR resolution).
 GATED = ("mia_success", "mia_auc", "mia_tpr_1pct", "mia_tpr_01pct", "gia_similarity", "gia_success",

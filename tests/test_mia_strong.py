@@ -158,6 +158,15 @@ def test_low_fpr_rates_are_nan_where_the_sample_cannot_resolve_them() -> None:
         assert r["n_nonmembers"] == n_neg == r["n_nonmember_recordings"]
 
 
+def test_a_nominal_fpr_equal_to_fpr_min_keeps_both_keys() -> None:
+    rng = np.random.default_rng(8)
+    y = np.r_[np.ones(50, bool), np.zeros(100, bool)]  # fpr_min = 1 / 100 = the 1 % column
+    s = rng.normal(size=y.size) + y
+    r = metrics(s, y, s > 0.5, np.arange(y.size), fprs=(0.01, 0.001), n_boot=100, alpha=0.05, rng=rng)
+    assert r["tpr_at_0.01_fpr"]["tpr"] == r["tpr_at_fpr_min"]["tpr"]
+    assert np.isnan(r["tpr_at_0.001_fpr"]["tpr"])
+
+
 # -- the headline choice ---------------------------------------------------------------------------------
 def _bank(sig: Signals) -> BankSignals:
     resid = np.zeros((*sig.loss.shape, 2))

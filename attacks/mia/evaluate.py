@@ -126,8 +126,8 @@ def metrics(scores: np.ndarray, labels: np.ndarray, pred: np.ndarray, units: np.
         "fpr_min": fpr_min,
         "fpr": fpr, "tpr": tpr,
     }
-    for f in (*fprs, fpr_min):
-        key = "tpr_at_fpr_min" if f == fpr_min else f"tpr_at_{f:g}_fpr"
+    # explicit keys: a nominal FPR may equal fpr_min (100 or 1000 non-members)
+    for key, f in [*((f"tpr_at_{f:g}_fpr", f) for f in fprs), ("tpr_at_fpr_min", fpr_min)]:
         point = tpr_at_fpr(scores, labels, f, alpha)
         resolved = f >= fpr_min
         lo, hi = ci[f"tpr_at_{f:g}"]
@@ -137,41 +137,15 @@ def metrics(scores: np.ndarray, labels: np.ndarray, pred: np.ndarray, units: np.
     return out
 
 
-def evaluate_attack(
-    attack: MiaAttack, signals: Signals, target: int, *, groups: np.ndarray | None = None,
-    n_pseudo: int = 4, fprs: Sequence[float] = DEFAULT_FPRS, alpha: float = 0.05, n_boot: int = 1000,
-    seed: int = 0,
-) -> dict:
-    """Metrics of `attack` against model `target`: {"window": {...}, "recording": {...} if groups}.
-
-    Each level has the keys of `metrics` plus threshold, shadow_success and shadow_auc.
-    """
-    signals = _with_groups(signals, groups)
-    out: dict = {"attack": attack.name, "target": int(target)}
-    for i, (level, sc) in enumerate(score_levels(attack, signals, target, n_pseudo).items()):
-        rng = np.random.default_rng([seed, i])
-        out[level] = {**metrics(sc.scores, sc.labels, sc.scores >= sc.threshold, sc.units, fprs=fprs,
-                                n_boot=n_boot, alpha=alpha, rng=rng),
-                      "threshold": sc.threshold, "shadow_success": sc.shadow_success, "shadow_auc": sc.shadow_auc}
-    return out
-
-
-def leave_one_out(
-    attack: MiaAttack, signals: Signals, targets: Sequence[int], groups: np.ndarray | None = None, *,
-    n_pseudo: int = 4, fprs: Sequence[float] = DEFAULT_FPRS, alpha: float = 0.05, n_boot: int = 1000,
-    seed: int = 0,
-) -> dict:
-    """The same metrics with scores and labels pooled over several target models.
+def pool(per_target: Sequence[dict[str, Scored]], *, fprs: Sequence[float] = DEFAULT_FPRS, alpha: float = 0.05,
+         n_boot: int = 1000, seed: int = 0) -> dict:
+    """Per level, the metrics of scores and labels pooled over the given targets' `score_levels`.
 
     Each target keeps its own shadow-chosen threshold (its shadows exclude it); "success" is the
     balanced accuracy of the pooled predictions. The bootstrap resamples recordings, each carrying
-    its scores from every target. Costs (1 + n_pseudo) attack runs per target.
+    its scores from every target.
     """
-    if len(targets) == 0 or len(set(targets)) != len(targets):
-        raise ValueError(f"targets must be distinct and non-empty, got {list(targets)}")
-    signals = _with_groups(signals, groups)
-    per_target = [score_levels(attack, signals, int(t), n_pseudo) for t in targets]
-    out: dict = {"attack": attack.name, "targets": [int(t) for t in targets]}
+    out: dict = {}
     for i, level in enumerate(per_target[0]):
         rows = [pt[level] for pt in per_target]
         s = np.concatenate([r.scores for r in rows])
@@ -186,6 +160,37 @@ def leave_one_out(
             "shadow_auc": float(np.mean([r.shadow_auc for r in rows])),
         }
     return out
+
+
+def evaluate_attack(
+    attack: MiaAttack, signals: Signals, target: int, *, groups: np.ndarray | None = None,
+    n_pseudo: int = 4, fprs: Sequence[float] = DEFAULT_FPRS, alpha: float = 0.05, n_boot: int = 1000,
+    seed: int = 0,
+) -> dict:
+    """Metrics of `attack` against model `target`: {"window": {...}, "recording": {...} if groups}.
+
+    Each level has the keys of `metrics` plus threshold, shadow_success and shadow_auc.
+    """
+    scored = score_levels(attack, _with_groups(signals, groups), target, n_pseudo)
+    out: dict = {"attack": attack.name, "target": int(target)}
+    for level, m in pool([scored], fprs=fprs, alpha=alpha, n_boot=n_boot, seed=seed).items():
+        out[level] = {**m, "threshold": m["thresholds"][0]}
+    return out
+
+
+def leave_one_out(
+    attack: MiaAttack, signals: Signals, targets: Sequence[int], groups: np.ndarray | None = None, *,
+    n_pseudo: int = 4, fprs: Sequence[float] = DEFAULT_FPRS, alpha: float = 0.05, n_boot: int = 1000,
+    seed: int = 0,
+) -> dict:
+    """`pool` over several target models, each scored by `score_levels`; costs (1 + n_pseudo) attack
+    runs per target."""
+    if len(targets) == 0 or len(set(targets)) != len(targets):
+        raise ValueError(f"targets must be distinct and non-empty, got {list(targets)}")
+    signals = _with_groups(signals, groups)
+    per_target = [score_levels(attack, signals, int(t), n_pseudo) for t in targets]
+    out: dict = {"attack": attack.name, "targets": [int(t) for t in targets]}
+    return {**out, **pool(per_target, fprs=fprs, alpha=alpha, n_boot=n_boot, seed=seed)}
 
 
 def selection_auc(attack: MiaAttack, signals: Signals, exclude: Sequence[int], pseudo: Sequence[int]) -> dict:

@@ -11,11 +11,41 @@ spirit of BaVarIA).
 """
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 from scipy import stats
 
+from attacks.mia.base import MiaConfig
+from core.config import require
+
 VAR_FLOOR = 1e-12
 VARIANCES = ("auto", "global", "per_example", "shrunk")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class GaussFitConfig(MiaConfig):
+    """The settings every likelihood-ratio attack shares. mode: "online" (IN and OUT fits) or
+    "offline" (OUT only). c: offset in phi = -log(loss + c); if c_relative, times the median OUT loss
+    of the references. location: "median" or "mean". variance: one of VARIANCES. min_per_side:
+    models on a side below which "auto" uses the pooled variance. prior_strength: pseudo-observations
+    of the pooled variance in "shrunk"."""
+
+    mode: str = "online"
+    c: float = 1e-3
+    c_relative: bool = True
+    location: str = "median"
+    variance: str = "auto"
+    min_per_side: int = 32
+    prior_strength: float = 8.0
+
+    def validate(self) -> None:
+        require(self.mode in ("online", "offline"), self, "mode", self.mode, "must be online or offline")
+        require(self.c > 0, self, "c", self.c, "must be > 0")
+        require(self.location in ("median", "mean"), self, "location", self.location, "median or mean")
+        require(self.variance in VARIANCES, self, "variance", self.variance, f"must be one of {VARIANCES}")
+        require(self.min_per_side >= 2, self, "min_per_side", self.min_per_side, "must be >= 2")
+        require(self.prior_strength > 0, self, "prior_strength", self.prior_strength, "must be > 0")
 
 
 def masked_median(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -120,22 +150,23 @@ def mvn_ratio(x_t: np.ndarray, x_ref: np.ndarray, ins: np.ndarray, outs: np.ndar
     return mvn_logpdf(x_t, mu_in, cov_in) - mvn_logpdf(x_t, mu_out, cov_out)
 
 
-def relative_offset(c: float, relative: bool, loss: np.ndarray, outs: np.ndarray, usable: np.ndarray) -> float:
+def relative_offset(cfg: GaussFitConfig, loss: np.ndarray, outs: np.ndarray, usable: np.ndarray) -> float:
     """The offset c of phi = -log(loss + c): times the median OUT loss of the references if relative."""
-    if not relative:
-        return c
+    if not cfg.c_relative:
+        return cfg.c
     pick = outs if outs.any() else usable
     med = float(np.median(loss[pick]))
-    return c * med if med > 0 else c
+    return cfg.c * med if med > 0 else cfg.c
 
 
-def likelihood_ratio(phi_t: np.ndarray, phi: np.ndarray, ins: np.ndarray, outs: np.ndarray, *, mode: str,
-                     location: str, variance: str, min_per_side: int, prior_strength: float) -> np.ndarray:
+def likelihood_ratio(phi_t: np.ndarray, phi: np.ndarray, ins: np.ndarray, outs: np.ndarray,
+                     cfg: GaussFitConfig) -> np.ndarray:
     """LiRA's per-column score from target statistics (C,) and reference statistics (K, C): online
     log N(phi_t; IN) - log N(phi_t; OUT), offline log Phi((phi_t - mu_out) / s_out)."""
-    fit = dict(location=location, variance=variance, min_per_side=min_per_side, prior_strength=prior_strength)
+    fit = dict(location=cfg.location, variance=cfg.variance, min_per_side=cfg.min_per_side,
+               prior_strength=cfg.prior_strength)
     mu_out, var_out, n_out = fit_side(phi, outs, **fit)
-    if mode == "offline":
+    if cfg.mode == "offline":
         if (n_out == 0).any():  # no OUT model for these columns: population-level OUT fit
             mu_out = np.where(n_out == 0, np.median(phi[outs]), mu_out)
             var_out = np.where(n_out == 0, np.var(phi[outs]) + VAR_FLOOR, var_out)

@@ -33,35 +33,23 @@ import dataclasses
 
 import numpy as np
 
-from attacks.mia.base import MiaAttack, MiaConfig, Query, Signals
-from attacks.mia.gauss import VARIANCES, likelihood_ratio, mvn_ratio, relative_offset
+from attacks.mia.base import MiaAttack, Query, Signals
+from attacks.mia.gauss import GaussFitConfig, likelihood_ratio, mvn_ratio, relative_offset
 from core.config import require
 
 QUERIES = ("auto", "single", "per_query", "multivariate")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
-class LiraConfig(MiaConfig):
-    """mode: "online" (IN and OUT fits) or "offline" (OUT only). statistic: "logloss" or "residual".
-    queries: "auto" (per_query when augmented signals exist, else single), "single", "per_query" or
-    "multivariate". c: offset in phi = -log(loss + c); if c_relative, times the median OUT loss of the
-    references. location: "median" or "mean". variance: "auto", "global", "per_example" or "shrunk".
-    min_per_side: models on a side below which "auto" uses the pooled variance for an example.
-    prior_strength: pseudo-observations of the pooled variance in "shrunk".
-    """
+class LiraConfig(GaussFitConfig):
+    """statistic: "logloss" or "residual". queries: "auto" (per_query when augmented signals exist,
+    else single), "single", "per_query" or "multivariate". The fit settings: `GaussFitConfig`."""
 
-    mode: str = "online"
     statistic: str = "logloss"
     queries: str = "auto"
-    c: float = 1e-3
-    c_relative: bool = True
-    location: str = "median"
-    variance: str = "auto"
-    min_per_side: int = 32
-    prior_strength: float = 8.0
 
     def validate(self) -> None:
-        require(self.mode in ("online", "offline"), self, "mode", self.mode, "must be online or offline")
+        super().validate()
         require(self.statistic in ("logloss", "residual"), self, "statistic", self.statistic,
                 "must be logloss or residual")
         require(self.statistic == "logloss" or self.mode == "online", self, "statistic", self.statistic,
@@ -71,13 +59,8 @@ class LiraConfig(MiaConfig):
                 self.queries, "the residual statistic uses the unrotated window: use auto or single")
         require(self.queries != "multivariate" or self.mode == "online", self, "queries", self.queries,
                 "the multivariate fit is online only")
-        require(self.c > 0, self, "c", self.c, "must be > 0")
-        require(self.location in ("median", "mean"), self, "location", self.location, "median or mean")
-        require(self.variance in VARIANCES, self, "variance", self.variance, f"must be one of {VARIANCES}")
         require(self.statistic == "logloss" or self.variance in ("auto", "global"), self, "variance",
                 self.variance, "the residual statistic uses a pooled covariance: use auto or global")
-        require(self.min_per_side >= 2, self, "min_per_side", self.min_per_side, "must be >= 2")
-        require(self.prior_strength > 0, self, "prior_strength", self.prior_strength, "must be > 0")
 
 
 class Lira(MiaAttack):
@@ -99,7 +82,7 @@ class Lira(MiaAttack):
         queries = cfg.queries
         if queries == "auto":
             queries = "per_query" if query.aug_loss is not None and refs.aug_loss is not None else "single"
-        c = relative_offset(cfg.c, cfg.c_relative, refs.loss, outs, refs.usable)
+        c = relative_offset(cfg, refs.loss, outs, refs.usable)
         if queries == "single":
             return self.ratio(-np.log(query.loss + c), -np.log(refs.loss + c), ins, outs)
         assert query.aug_loss is not None and refs.aug_loss is not None
@@ -114,7 +97,4 @@ class Lira(MiaAttack):
 
     def ratio(self, phi_t: np.ndarray, phi: np.ndarray, ins: np.ndarray, outs: np.ndarray) -> np.ndarray:
         """The per-column score from target statistics (C,) and reference statistics (K, C)."""
-        cfg = self.config
-        return likelihood_ratio(phi_t, phi, ins, outs, mode=cfg.mode, location=cfg.location,
-                                variance=cfg.variance, min_per_side=cfg.min_per_side,
-                                prior_strength=cfg.prior_strength)
+        return likelihood_ratio(phi_t, phi, ins, outs, self.config)

@@ -26,34 +26,24 @@ import dataclasses
 
 import numpy as np
 
-from attacks.mia.base import MiaAttack, MiaConfig, Query, Signals
-from attacks.mia.gauss import VARIANCES, likelihood_ratio, relative_offset
+from attacks.mia.base import MiaAttack, Query, Signals
+from attacks.mia.gauss import GaussFitConfig, likelihood_ratio, relative_offset
 from core.config import require
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
-class LiraRecConfig(MiaConfig):
-    """mode: "online" or "offline". queries: "auto" (yaw queries when present), "single" or
-    "augmented". c, c_relative, location, variance, min_per_side, prior_strength: as `lira`."""
+class LiraRecConfig(GaussFitConfig):
+    """queries: "auto" (yaw queries when present), "single" or "augmented". The fit settings:
+    `GaussFitConfig`, here with the mean location and the pooled ("global") variance by default."""
 
-    mode: str = "online"
     queries: str = "auto"
-    c: float = 1e-3
-    c_relative: bool = True
     location: str = "mean"
     variance: str = "global"
-    min_per_side: int = 32
-    prior_strength: float = 8.0
 
     def validate(self) -> None:
-        require(self.mode in ("online", "offline"), self, "mode", self.mode, "must be online or offline")
+        super().validate()
         require(self.queries in ("auto", "single", "augmented"), self, "queries", self.queries,
                 "must be auto, single or augmented")
-        require(self.c > 0, self, "c", self.c, "must be > 0")
-        require(self.location in ("median", "mean"), self, "location", self.location, "median or mean")
-        require(self.variance in VARIANCES, self, "variance", self.variance, f"must be one of {VARIANCES}")
-        require(self.min_per_side >= 2, self, "min_per_side", self.min_per_side, "must be >= 2")
-        require(self.prior_strength > 0, self, "prior_strength", self.prior_strength, "must be > 0")
 
 
 def recording_means(x: np.ndarray, mask: np.ndarray, inverse: np.ndarray, n_groups: int
@@ -79,7 +69,7 @@ class LiraRec(MiaAttack):
         cfg = self.config
         assert refs.groups is not None  # checked by MiaAttack.score
         ins, outs = refs.sides()
-        c = relative_offset(cfg.c, cfg.c_relative, refs.loss, outs, refs.usable)
+        c = relative_offset(cfg, refs.loss, outs, refs.usable)
         augmented = cfg.queries == "augmented" or (
             cfg.queries == "auto" and query.aug_loss is not None and refs.aug_loss is not None)
         if augmented:
@@ -101,7 +91,5 @@ class LiraRec(MiaAttack):
         used = n_used > 0
         rec_ins, rec_outs = used & (n_in == 1), used & (n_in == 0)
         target = recording_means(phi_t[None], np.ones((1, phi_t.size), bool), inverse, g)[0][0]  # (1, G) -> (G,)
-        lam = likelihood_ratio(target, np.where(used, rec_phi, np.nan), rec_ins, rec_outs, mode=cfg.mode,
-                               location=cfg.location, variance=cfg.variance, min_per_side=cfg.min_per_side,
-                               prior_strength=cfg.prior_strength)
+        lam = likelihood_ratio(target, np.where(used, rec_phi, np.nan), rec_ins, rec_outs, cfg)
         return lam[inverse]  # (G,) -> (N,): every window carries its recording's score

@@ -91,7 +91,7 @@ class Rmia(MiaAttack):
         """The kernel temperature tau^2: configured, or the median OUT loss of the references."""
         if self.config.tau2 is not None:
             return float(self.config.tau2)
-        ins, outs = refs.sides()
+        _, outs = refs.sides()
         pick = outs if outs.any() else refs.usable
         med = float(np.median(refs.loss[pick]))
         return med if med > 0 else 1.0

@@ -23,7 +23,7 @@ import numpy as np
 
 from attacks.bank import Bank, BankSignals, FamilyResult, compute_signals
 from attacks.mia.base import Signals
-from attacks.mia.evaluate import evaluate_attack, leave_one_out, selection_auc
+from attacks.mia.evaluate import pool, score_levels, selection_auc
 from attacks.mia.registry import MIA_ATTACKS
 from core import schema
 from core.config import Config, require
@@ -118,8 +118,10 @@ def run_mia(bank: BankSignals, cfg: MiaRunConfig) -> MiaResult:
             raise ConfigError(f"MIA attack {name!r} needs more shadow models; raise --shadows")
         pick = spare or list(range(1, 1 + n_pseudo))
         try:
-            one = evaluate_attack(attack, signals, 0, n_pseudo=n_pseudo, n_boot=cfg.n_boot)
-            pooled = leave_one_out(attack, signals, targets, n_pseudo=n_pseudo, n_boot=cfg.n_boot)
+            # each target is scored once: model 0's own numbers are the pool of its scores alone
+            per_target = [score_levels(attack, signals, t, n_pseudo) for t in targets]
+            one = pool(per_target[:1], n_boot=cfg.n_boot)
+            pooled = pool(per_target, n_boot=cfg.n_boot)
             if cfg.headline == "auto":
                 selection[name] = selection_auc(attack, signals, [0], pick)[cfg.headline_level]
         except ValueError as exc:  # too few shadow models on one side of some example
