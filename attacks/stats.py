@@ -245,3 +245,56 @@ def rate_intervals(scores: np.ndarray, labels: np.ndarray, pred: np.ndarray, gro
         return {k: (float("nan"), float("nan")) for k in names}
     lo, hi = np.quantile(kept, [alpha / 2, 1 - alpha / 2], axis=0)  # (B, S) -> (S,) each
     return {k: (float(lo[j]), float(hi[j])) for j, k in enumerate(names)}
+
+
+def cluster_mean_interval(values: np.ndarray, groups: np.ndarray, *, n_boot: int = 1000, alpha: float = 0.05,
+                          rng: np.random.Generator) -> tuple[float, float]:
+    """Percentile (1 - alpha) interval of the mean of `values`, resampling whole groups with replacement.
+
+    The same resampling as `bootstrap_interval` with the statistic "mean", computed with integer group
+    weights: one resample costs O(groups) after one pass over the units.
+    """
+    v = np.asarray(values, dtype=np.float64).ravel()
+    g = np.asarray(groups).ravel()
+    if v.size == 0 or g.shape != v.shape or n_boot < 1 or not 0 < alpha < 1:
+        raise ValueError(f"need values and groups of one length (> 0), n_boot >= 1 and alpha in (0, 1); "
+                         f"got {v.shape}, {g.shape}, {n_boot}, {alpha}")
+    ids, inverse = np.unique(g, return_inverse=True)
+    sums = np.bincount(inverse, weights=v, minlength=ids.size)  # (G,)
+    sizes = np.bincount(inverse, minlength=ids.size).astype(np.float64)  # (G,)
+    counts = rng.multinomial(ids.size, np.full(ids.size, 1.0 / ids.size), size=n_boot)  # (n_boot, G)
+    means = (counts @ sums) / (counts @ sizes)
+    lo, hi = np.quantile(means, [alpha / 2, 1 - alpha / 2])
+    return float(lo), float(hi)
+
+
+def mcnemar_exact(b: int, c: int) -> float:
+    """Two-sided exact McNemar p-value of b and c discordant pairs (a binomial test of b in b + c at
+    1/2); 1.0 when no pair is discordant."""
+    if b < 0 or c < 0:
+        raise ValueError(f"discordant counts must be >= 0, got {b}, {c}")
+    if b + c == 0:
+        return 1.0
+    return float(stats.binomtest(int(b), int(b + c), 0.5).pvalue)
+
+
+def cluster_binomial_interval(hits: np.ndarray, groups: np.ndarray, alpha: float = 0.05) -> tuple[float, float]:
+    """(1 - alpha) interval of a rate whose trials are correlated within groups: Clopper-Pearson at the
+    effective sample size n_eff = p (1 - p) / var, var the cluster-robust variance of the mean
+    (Korn & Graubard 1998). n_eff is capped at n; at p = 0 or 1 the plain n is used (var is 0 there),
+    and so are independent trials, one per group."""
+    h = np.asarray(hits, dtype=np.float64).ravel()
+    g = np.asarray(groups).ravel()
+    if h.size == 0 or g.shape != h.shape:
+        raise ValueError(f"need hits and groups of one length (> 0), got {h.shape}, {g.shape}")
+    n, p = h.size, float(h.mean())
+    ids, inverse = np.unique(g, return_inverse=True)
+    n_eff = float(n)
+    if 0.0 < p < 1.0 and ids.size > 1:
+        resid = np.bincount(inverse, weights=h - p, minlength=ids.size)  # (G,) per-group sum of h - p
+        var = ids.size / (ids.size - 1) * float(np.sum(resid ** 2)) / n ** 2
+        if var > 0:
+            n_eff = min(float(n), p * (1.0 - p) / var)
+    lo = clopper_pearson_lower(p * n_eff, n_eff, alpha / 2)
+    hi = clopper_pearson_upper(p * n_eff, n_eff, alpha / 2)
+    return float(lo), float(hi)

@@ -26,9 +26,9 @@ def mia_component(attack: str, scope: str, level: str) -> str:
     return f"mia.{attack}.{scope}.{level}"
 
 
-def gia_component(attack: str, checkpoint: str) -> str:
-    """One gradient-inversion attack's mean scores at a checkpoint ("early" or "final")."""
-    return f"gia.{attack}.{checkpoint}"
+def gia_component(attack: str, checkpoint: str, batch_size: int = 1) -> str:
+    """One gradient-inversion attack's scores at a checkpoint ("early" or "final") and batch size."""
+    return f"gia.{attack}.{checkpoint}" + ("" if batch_size == 1 else f".b{batch_size}")
 
 
 # -- (component, metric) pairs read outside their producer --------------------------------------------

@@ -135,14 +135,14 @@ def test_layerwise_cosine_ignores_per_layer_scaling_and_subspace_loss_ignores_sv
     released = u @ (torch.diag(torch.tensor([1.0, 1.0])) + torch.randn(2, 2, generator=g)) @ v.t()
     attack = Adaptive(AdaptiveConfig(cosine_weight=0.0, subspace_weight=1.0, fallback_rank=2))
     obs = dataclasses.replace(_fake_obs(), released={"w": released})
-    ctx = attack.prepare(obs, ["w"])
+    ctx = {**attack.shared(obs, ["w"]), **attack.per_problem(obs, ["w"])}
     assert float(attack.matching_loss([clean], [released], ctx)) < 1e-6
     assert float(attack.matching_loss([torch.randn(4, 6, generator=g)], [released], ctx)) > 0.1
 
 
 def _fake_obs() -> Observation:
     return Observation(released={}, state={}, model_config=ModelConfig(variant="pico"), train_mode=False,
-                       loss=0.0, batch_size=1, input_shape=(6, 200), defense_name="none",
+                       batch_size=1, input_shape=(6, 200), defense_name="none",
                        defense_config=DEFENSES["none"].config_cls(), plan=PLAN)
 
 

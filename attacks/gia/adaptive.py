@@ -27,7 +27,7 @@ import dataclasses
 
 import torch
 
-from attacks.gia.base import Observation, flat
+from attacks.gia.base import Observation
 from attacks.gia.matching import GradientMatching, MatchingConfig
 from core.config import require
 
@@ -55,26 +55,12 @@ class AdaptiveConfig(MatchingConfig):
         require(self.fallback_rank >= 1, self, "fallback_rank", self.fallback_rank, "must be >= 1")
 
 
-def segment_ids(tensors: list[torch.Tensor]) -> torch.Tensor:
-    """Index of the tensor each entry of their concatenation belongs to: (sum numel,)."""
-    sizes = torch.tensor([t.numel() for t in tensors])
-    return torch.repeat_interleave(torch.arange(len(tensors)), sizes)
-
-
-def layerwise_cosine_loss(grads: list[torch.Tensor], target: list[torch.Tensor],
-                          seg: torch.Tensor | None = None) -> torch.Tensor:
+def layerwise_cosine_loss(grads: list[torch.Tensor], target: list[torch.Tensor]) -> torch.Tensor:
     """Mean over tensors of 1 - cos(grad_l, target_l); tensors with a zero target are skipped.
-    Computed on the concatenation with segment sums (two ops instead of a loop over tensors)."""
-    seg = segment_ids(target) if seg is None else seg
-    g, r = flat(grads), flat(target).detach()
-    n = len(target)
-    dots = g.new_zeros(n).index_add(0, seg, g * r)  # (L,)
-    g_norm = g.new_zeros(n).index_add(0, seg, g * g).sqrt()  # (L,)
-    r_norm = r.new_zeros(n).index_add(0, seg, r * r).sqrt()  # (L,)
-    keep = r_norm > 0
-    if not bool(keep.any()):
-        return g.sum() * 0.0
-    return (1.0 - dots[keep] / (g_norm[keep] * r_norm[keep] + 1e-12)).mean()
+    The plain definition, one tensor at a time (the attack computes it grouped by shape)."""
+    terms = [1.0 - (g * r).sum() / (g.norm() * r.norm() + 1e-12) for g, r in zip(grads, target, strict=True)
+             if float(r.norm()) > 0]
+    return torch.stack(terms).mean() if terms else grads[0].sum() * 0.0
 
 
 def _matrix(t: torch.Tensor) -> torch.Tensor:
@@ -82,43 +68,68 @@ def _matrix(t: torch.Tensor) -> torch.Tensor:
     return t.reshape(1, -1) if t.dim() <= 1 else t.reshape(t.shape[0], -1)  # shape -> (out, rest)
 
 
+def shape_groups(tensors: list[torch.Tensor]) -> list[list[int]]:
+    """Indices of the tensors grouped by shape, so that a group's terms are one batched op each
+    (a vmapped loop over ~100 small tensors costs more in op dispatch than in arithmetic)."""
+    groups: dict[tuple[int, ...], list[int]] = {}
+    for i, t in enumerate(tensors):
+        groups.setdefault(tuple(t.shape), []).append(i)
+    return list(groups.values())
+
+
 class Adaptive(GradientMatching):
     name = "adaptive"
     config_cls = AdaptiveConfig
 
-    def prepare(self, obs: Observation, names: list[str]) -> dict:
+    def shared(self, obs: Observation, names: list[str]) -> dict:
+        tensors = [obs.released[n] for n in names]
+        groups = shape_groups(tensors)
+        # a scalar's subspace is everything: the subspace loss says nothing about it
+        basis_groups = [gi for gi, idx in enumerate(groups) if tensors[idx[0]].numel() > 1]
+        return {**super().shared(obs, names), "groups": groups,
+                "basis_groups": basis_groups if self.config.subspace_weight else []}
+
+    def per_problem(self, obs: Observation, names: list[str]) -> dict:
         cfg: AdaptiveConfig = self.config
-        ctx = {**super().prepare(obs, names), "seg": segment_ids([obs.released[n] for n in names]),
-               "bases": None}
+        ctx = super().per_problem(obs, names)
+        tensors = [obs.released[n].detach().to(torch.float32) for n in names]
+        groups = shape_groups(tensors)
+        stacked = [torch.stack([tensors[i] for i in idx]) for idx in groups]  # (n_g, *shape) per group
+        ctx["group_target"] = stacked
+        ctx["group_norm"] = [t.flatten(1).norm(dim=1) for t in stacked]  # (n_g,)
         if cfg.subspace_weight == 0:
             return ctx
         k = obs.defense_rank if obs.defense_rank is not None else cfg.fallback_rank
         bases = []
-        for n in names:
-            m = _matrix(obs.released[n].detach().to(torch.float32))  # (out, rest)
-            if m.numel() <= 1:
-                bases.append(None)  # a scalar: its subspace is everything, the loss says nothing
+        for t in stacked:
+            if t[0].numel() <= 1:
                 continue
-            u, _, vh = torch.linalg.svd(m, full_matrices=False)  # (m, r), (r,), (r, n)
-            kk = min(k, min(m.shape))
-            bases.append((u[:, :kk], vh[:kk].t()))  # (m, k), (n, k)
+            m = torch.stack([_matrix(x) for x in t])  # (n_g, out, rest)
+            u, _, vh = torch.linalg.svd(m, full_matrices=False)  # (n_g, m, r), (n_g, r), (n_g, r, n)
+            kk = min(k, min(m.shape[1:]))
+            bases.append((u[..., :kk], vh[:, :kk].transpose(1, 2)))  # (n_g, m, k), (n_g, n, k)
         ctx["bases"] = bases
         return ctx
 
     def matching_loss(self, grads: list[torch.Tensor], target: list[torch.Tensor], ctx: dict) -> torch.Tensor:
         cfg: AdaptiveConfig = self.config
+        stacked = [torch.stack([grads[i] for i in idx]) for idx in ctx["groups"]]  # (n_g, *shape) per group
         loss = grads[0].sum() * 0.0
         if cfg.cosine_weight:
-            loss = loss + cfg.cosine_weight * layerwise_cosine_loss(grads, target, ctx["seg"])
-        if cfg.subspace_weight and ctx["bases"] is not None:
+            terms, kept = [], []
+            for g, r, r_norm in zip(stacked, ctx["group_target"], ctx["group_norm"], strict=True):
+                keep = (r_norm > 0).to(g.dtype)  # a weight, not a mask: no data-dependent shapes under vmap
+                dots = (g * r).flatten(1).sum(1)  # (n_g,)
+                terms.append((1.0 - dots / (g.flatten(1).norm(dim=1) * r_norm + 1e-12)) * keep)
+                kept.append(keep)
+            loss = loss + cfg.cosine_weight * torch.cat(terms).sum() / torch.cat(kept).sum().clamp(min=1.0)
+        if cfg.subspace_weight and ctx["basis_groups"]:
             terms = []
-            for g, basis in zip(grads, ctx["bases"], strict=True):
-                if basis is None:
-                    continue
-                u, v = basis
-                gm = _matrix(g)
-                inside = (u.t() @ gm @ v).square().sum()  # (k, m) @ (m, n) @ (n, k) -> (k, k)
-                terms.append(1.0 - inside / (gm.square().sum() + 1e-24))
-            if terms:
-                loss = loss + cfg.subspace_weight * torch.stack(terms).mean()
+            for gi, (u, v) in zip(ctx["basis_groups"], ctx["bases"], strict=True):
+                g = stacked[gi]
+                rows = 1 if g.dim() <= 2 else g.shape[1]  # the matricization of `_matrix`, per tensor
+                gm = g.reshape(g.shape[0], rows, -1)  # (n_g, *shape) -> (n_g, m, n)
+                inside = (u.transpose(1, 2) @ gm @ v).square().sum((1, 2))  # (n_g,k,m) @ (n_g,m,n) @ (n_g,n,k)
+                terms.append(1.0 - inside / (gm.square().sum((1, 2)) + 1e-24))
+            loss = loss + cfg.subspace_weight * torch.cat(terms).mean()
         return loss

@@ -2,8 +2,9 @@
 
 Threat model (docs/methods.md section 1.3): an
 honest-but-curious observer of one *released* training update -- what `defense.release` returns for
-one batch of B windows -- who knows the architecture, the weights at that step, the loss value, B,
-the defense and its hyperparameters. `observe` computes the gradient the defense asks for (mean batch
+one batch of B windows -- who knows the architecture, the weights at that step, B, the defense and
+its hyperparameters. Not the batch's clean loss: a DP release reveals only the noised update, and
+the loss is a function of the private batch. `observe` computes the gradient the defense asks for (mean batch
 or per-sample, no DropPath), releases it, and splits the outcome in two: an `Observation` (all an
 attack may read) and a `GroundTruth` (for scoring only; never passed to an attack).
 
@@ -19,7 +20,7 @@ import contextlib
 import copy
 import dataclasses
 import types
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import ClassVar
 
 import torch
@@ -90,7 +91,6 @@ class Observation:
     state: Mapping[str, torch.Tensor]  # model weights (and buffers) at that step
     model_config: ModelConfig
     train_mode: bool  # the client's module mode (matters for BatchNorm only)
-    loss: float  # the batch's mean training loss
     batch_size: int  # B
     input_shape: tuple[int, int]  # (channels, window length) of one example
     defense_name: str
@@ -151,20 +151,18 @@ def observe(model: nn.Module, defense: Defense, x: torch.Tensor, y: torch.Tensor
     defense.check_model(model)
     client = copy.deepcopy(model)
     if defense.per_sample:
-        losses, clean = per_sample_gradients(client, x, y, None)
-        loss = float(losses.mean())
+        _, clean = per_sample_gradients(client, x, y, None)
     else:
         params = [p for p in client.parameters() if p.requires_grad]
         names = [n for n, p in client.named_parameters() if p.requires_grad]
         loss_t = per_example_loss(client(x, None), y).mean()
         clean = dict(zip(names, torch.autograd.grad(loss_t, params), strict=True))
-        loss = float(loss_t.detach())
     clean = {k: g.detach() for k, g in clean.items()}
     released = defense.release({k: g.clone() for k, g in clean.items()}, generator=generator)
     obs = Observation(
         released=types.MappingProxyType({k: g.detach().clone() for k, g in released.items()}),
         state=types.MappingProxyType({k: v.detach().clone() for k, v in model.state_dict().items()}),
-        model_config=model.cfg, train_mode=model.training, loss=loss, batch_size=int(x.shape[0]),
+        model_config=model.cfg, train_mode=model.training, batch_size=int(x.shape[0]),
         input_shape=(int(x.shape[1]), int(x.shape[2])), defense_name=defense.name,
         defense_config=defense.config, defense_rank=defense.subspace_rank(), plan=defense.plan,
     )
@@ -214,6 +212,14 @@ class GradientAttack(abc.ABC):
     def run(self, obs: Observation, *, generator: torch.Generator,
             callback: Callback | None = None) -> Reconstruction:
         """Reconstruct the batch behind `obs`; randomness only from `generator`."""
+
+    def run_batch(self, observations: Sequence[Observation], *, generators: Sequence[torch.Generator],
+                  callback: Callback | None = None) -> list[Reconstruction]:
+        """Reconstruct many independent updates, observation k with `generators[k]`. This default
+        solves them one by one; attacks that can stack problems (attacks/gia/matching.py) override it."""
+        if len(observations) != len(generators):
+            raise ValueError(f"run_batch: {len(observations)} observations but {len(generators)} generators")
+        return [self.run(o, generator=g, callback=callback) for o, g in zip(observations, generators, strict=True)]
 
 
 def flat(tensors: list[torch.Tensor]) -> torch.Tensor:

@@ -22,7 +22,7 @@ from scipy.optimize import linear_sum_assignment
 _EPS = 1e-12
 
 
-def _standardize(x: np.ndarray) -> np.ndarray:
+def standardize(x: np.ndarray) -> np.ndarray:
     """Per-channel zero-mean, unit-norm rows of (N, C, T); constant channels become 0."""
     x = np.asarray(x, dtype=np.float64)
     xc = x - x.mean(axis=-1, keepdims=True)
@@ -32,7 +32,7 @@ def _standardize(x: np.ndarray) -> np.ndarray:
 
 def mean_correlation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Unclipped channel-mean Pearson correlation of every pair: (N, C, T), (M, C, T) -> (N, M)."""
-    sa, sb = _standardize(a), _standardize(b)
+    sa, sb = standardize(a), standardize(b)
     return np.einsum("nct,mct->nm", sa, sb) / sa.shape[1]
 
 
@@ -43,12 +43,12 @@ def rs_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def channel_correlation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Pearson correlation per channel of aligned pairs: (N, C, T), (N, C, T) -> (N, C)."""
-    return np.einsum("nct,nct->nc", _standardize(a), _standardize(b))
+    return np.einsum("nct,nct->nc", standardize(a), standardize(b))
 
 
 def rs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """RS of aligned pairs: (N, C, T), (N, C, T) -> (N,)."""
-    sa, sb = _standardize(a), _standardize(b)
+    sa, sb = standardize(a), standardize(b)
     return np.maximum(np.einsum("nct,nct->n", sa, sb) / sa.shape[1], 0.0)
 
 

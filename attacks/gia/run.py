@@ -1,81 +1,130 @@
 """Gradient inversion against a trained target, at its early checkpoint and at the final model.
 
-docs/methods.md section 3; `run_family` is the family's entry point. For each checkpoint and each of
-`n_batches` batches of `batch_size` training windows, the client step is simulated by
+docs/methods.md section 3; `run_family` is the family's entry point. Per checkpoint the run draws
+`n_windows` training windows (distinct recordings first) for the B = `batch_size` setting and
+`n_multi_windows` further windows for the B = `multi_batch_size` setting; the early and the final
+checkpoint get different windows, so their attempts are independent. Each update is simulated by
 `attacks.gia.base.observe` with a defense object built from the run's recipe and plan, holding the
-state the defense had at that checkpoint (GANI's thresholds, AdaCliP's estimates); the attacker
-receives only the `Observation`. Each attack of `attacks_for(defense)` reconstructs the batch;
-`attacks.gia.metrics.score` compares it with the truth (and 999 distractor windows for top-1
-identification). The headline ("gia.best") is the attack with the highest mean RS over all attacked
-batches; the chance level of RS on random real pairs is reported.
+state the defense had at that checkpoint; attacks receive only the `Observation`.
+
+What runs where (the budget, docs/methods.md section 3.7):
+- the headline attack, fixed per defense in `headline` (never chosen with the ground truth), on
+  every window of both settings;
+- the other attacks (`attacks`, `extra`) on the first `n_detail` windows of the B = 1 setting;
+- independent problems are solved together (`GradientAttack.run_batch`, vmapped), and the jobs
+  (attack x checkpoint x setting) are spread over `workers` processes, one thread each.
+Scores and intervals: attacks/gia/evaluate.py.
 """
 from __future__ import annotations
 
 import dataclasses
+import logging
+import multiprocessing as mp
+import time
+import types
+from typing import Any
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from attacks.bank import Bank, FamilyResult, Recipe
-from attacks.gia.base import observe
-from attacks.gia.metrics import chance_rs, score
+from attacks.gia.base import Observation, observe
+from attacks.gia.evaluate import Reference, score_setting, summarize
+from attacks.gia.metrics import chance_rs
 from attacks.gia.registry import GIA_ATTACKS
 from core import schema
 from core.config import Config, require
 from core.results import Measure
-from core.seeds import np_rng, torch_gen
-from defenses import DEFENSES
+from core.seeds import derive, np_rng, torch_gen
+from defenses import DEFENSES, load_plugins
 from targets.data.windows import WindowSet
 from targets.model import build_model
 from targets.train import TrainedModel
 
 CHECKPOINTS = ("early", "final")
+log = logging.getLogger(__name__)
+ANY_DEFENSE = "*"
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class GiaRunConfig(Config):
-    """attacks: run against every defense; extra: defense name -> further attacks (e.g. the adaptive
-    one against the low-rank defenses); attack_settings: attack name -> config dict (budgets)."""
+    """attacks: run against every defense (on n_detail windows); extra: defense -> further attacks;
+    headline: defense -> the headline attack ("*" for any other defense); attack_settings: attack ->
+    config dict (budgets); batch_size / n_windows: the headline setting; multi_batch_size /
+    n_multi_windows: the B > 1 setting (0 = off); null_shifts: other batches each batch is scored
+    against for the null; workers: processes for the attack jobs."""
 
     attacks: tuple[str, ...] = ("analytic", "invertgrad")
     extra: dict = dataclasses.field(default_factory=lambda: {"gani": ["adaptive"], "directional": ["adaptive"]})
+    headline: dict = dataclasses.field(
+        default_factory=lambda: {ANY_DEFENSE: "invertgrad", "gani": "adaptive", "directional": "adaptive"})
     attack_settings: dict = dataclasses.field(default_factory=dict)
     batch_size: int = 1
-    n_batches: int = 2
+    n_windows: int = 64
+    n_detail: int = 16
+    multi_batch_size: int = 4
+    n_multi_windows: int = 32
     checkpoints: tuple[str, ...] = CHECKPOINTS
     n_distractors: int = 999
     threshold: float = 0.7
+    null_shifts: int = 8
+    n_boot: int = 1000
+    workers: int = 2
 
     def validate(self) -> None:
-        names = list(self.attacks) + [a for v in self.extra.values() for a in v]
+        names = list(self.attacks) + [a for v in self.extra.values() for a in v] + list(self.headline.values())
         for a in names:
             require(a in GIA_ATTACKS, self, "attacks", a, f"unknown GIA attack; choose from {sorted(GIA_ATTACKS)}")
         for d in self.extra:
             require(d in DEFENSES, self, "extra", d, f"unknown defense; known {sorted(DEFENSES)}")
+        require(ANY_DEFENSE in self.headline, self, "headline", self.headline,
+                f"needs an entry {ANY_DEFENSE!r} for defenses without their own")
+        for d in self.headline:
+            require(d == ANY_DEFENSE or d in DEFENSES, self, "headline", d,
+                    f"unknown defense; known {sorted(DEFENSES)}")
         for name, settings in self.attack_settings.items():
             require(name in GIA_ATTACKS, self, "attack_settings", name, f"unknown attack; known {sorted(GIA_ATTACKS)}")
             GIA_ATTACKS[name].config_cls.from_dict(settings)
         require(self.batch_size >= 1, self, "batch_size", self.batch_size, "must be >= 1")
-        require(self.n_batches >= 1, self, "n_batches", self.n_batches, "must be >= 1")
+        require(self.n_windows >= self.batch_size and self.n_windows % self.batch_size == 0, self, "n_windows",
+                self.n_windows, f"must be a positive multiple of batch_size={self.batch_size}")
+        require(0 <= self.n_detail <= self.n_windows and self.n_detail % self.batch_size == 0, self, "n_detail",
+                self.n_detail, f"must be a multiple of batch_size in [0, n_windows={self.n_windows}]")
+        require(self.multi_batch_size == 0 or (self.multi_batch_size >= 2 and self.multi_batch_size != self.batch_size),
+                self, "multi_batch_size", self.multi_batch_size, "must be 0 (off), or >= 2 and differ from batch_size")
+        if self.multi_batch_size:
+            require(self.n_multi_windows >= self.multi_batch_size and self.n_multi_windows % self.multi_batch_size == 0,
+                    self, "n_multi_windows", self.n_multi_windows,
+                    f"must be a positive multiple of multi_batch_size={self.multi_batch_size}")
         for c in self.checkpoints:
             require(c in CHECKPOINTS, self, "checkpoints", c, f"one of {CHECKPOINTS}")
+        require(len(self.checkpoints) >= 1, self, "checkpoints", self.checkpoints, "needs at least one")
         require(self.n_distractors >= 1, self, "n_distractors", self.n_distractors, "must be >= 1")
+        require(0 < self.threshold <= 1, self, "threshold", self.threshold, "must be in (0, 1]")
+        require(self.null_shifts >= 1, self, "null_shifts", self.null_shifts, "must be >= 1")
+        require(self.n_boot >= 100, self, "n_boot", self.n_boot, "must be >= 100")
+        require(1 <= self.workers <= 64, self, "workers", self.workers, "must be in 1..64")
+
+    def headline_for(self, defense: str) -> str:
+        return self.headline.get(defense, self.headline[ANY_DEFENSE])
 
     def attacks_for(self, defense: str) -> list[str]:
-        return list(self.attacks) + [a for a in self.extra.get(defense, []) if a not in self.attacks]
+        names = list(self.attacks) + list(self.extra.get(defense, [])) + [self.headline_for(defense)]
+        return list(dict.fromkeys(names))
+
+    def settings(self) -> list[int]:
+        """The batch sizes attacked: the headline's, then the B > 1 one."""
+        return [self.batch_size] + ([self.multi_batch_size] if self.multi_batch_size else [])
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class GiaResult:
-    numbers: dict[tuple[str, str], dict[str, float]]  # (attack, checkpoint) -> mean scores
-    best: str
+    numbers: dict[tuple[str, str, int], dict[str, float]]  # (attack, checkpoint, B) -> summary
+    headline: dict[str, float]  # the headline attack at batch_size, both checkpoints pooled
+    attack: str
     chance_rs: float
-    example: dict[str, np.ndarray]  # one reconstructed window of the best attack, with its truth
-
-    def headline(self) -> dict[str, float]:
-        rows = [v for (a, _), v in self.numbers.items() if a == self.best]
-        return {k: float(np.mean([r[k] for r in rows])) for k in ("rs", "success", "label_error")}
+    example: dict[str, np.ndarray]  # one reconstructed window of the headline attack, with its truth
 
 
 def _weights(target: TrainedModel, recipe: Recipe, checkpoint: str):
@@ -92,50 +141,146 @@ def _weights(target: TrainedModel, recipe: Recipe, checkpoint: str):
     return model, defense
 
 
+def draw_windows(windows: WindowSet, candidates: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """n distinct windows of `candidates`, one per recording in random order before any recording
+    gives a second (so attempts are as independent as the recordings allow)."""
+    if n > len(candidates):
+        raise ValueError(f"cannot draw {n} windows from {len(candidates)}")
+    shuffled = rng.permutation(candidates)
+    rec = windows.rec[shuffled]
+    rank = np.zeros(len(shuffled), dtype=np.int64)  # how many earlier picks share the recording
+    seen: dict[int, int] = {}
+    for i, r in enumerate(rec):
+        rank[i] = seen.get(int(r), 0)
+        seen[int(r)] = rank[i] + 1
+    return shuffled[np.lexsort((np.arange(len(shuffled)), rank))][:n]
+
+
+def _pack(observations: list[Observation]) -> tuple[dict, list[dict]]:
+    """Observations of one state as numpy (torch tensors would travel as shared-memory handles): the
+    common fields once, the released gradients per observation."""
+    first = observations[0]
+    common = {f.name: getattr(first, f.name) for f in dataclasses.fields(first) if f.name != "released"}
+    common["state"] = {k: v.numpy() for k, v in first.state.items()}
+    return common, [{k: v.numpy() for k, v in o.released.items()} for o in observations]
+
+
+def _unpack(common: dict, released: list[dict]) -> list[Observation]:
+    state = types.MappingProxyType({k: torch.from_numpy(v) for k, v in common["state"].items()})
+    return [Observation(**{**common, "state": state,
+                           "released": types.MappingProxyType({k: torch.from_numpy(v) for k, v in r.items()})})
+            for r in released]
+
+
+def _solve(job: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """One job (attack, settings, packed observations, seeds): stacked reconstructions (K, B, 6, T), (K, B, 2)."""
+    name, settings, (common, released), seeds = job
+    attack = GIA_ATTACKS[name](GIA_ATTACKS[name].config_cls.from_dict(settings))
+    gens = [torch.Generator().manual_seed(s) for s in seeds]
+    start = time.perf_counter()
+    recs = attack.run_batch(_unpack(common, released), generators=gens)
+    log.info("gia %s: %d problems at B=%d in %.1f s", name, len(recs), common["batch_size"],
+             time.perf_counter() - start)
+    return (np.stack([r.x_hat.detach().numpy() for r in recs]), np.stack([r.y_hat.detach().numpy() for r in recs]))
+
+
+def _init_worker(level: int, plugins: tuple[str, ...]) -> None:
+    torch.set_num_threads(1)  # one core per process: a vmapped stack does not use a second thread
+    logging.basicConfig(level=level)
+    # before any job is unpickled: a plug-in defense's config class travels inside the observations
+    load_plugins(list(plugins))
+
+
+def _run_jobs(jobs: list[tuple], workers: int, progress: bool,
+              plugins: tuple[str, ...] = ()) -> list[tuple[np.ndarray, np.ndarray]]:
+    if workers <= 1 or len(jobs) <= 1:
+        return [_solve(j) for j in tqdm(jobs, desc="gia jobs", disable=not progress, leave=False)]
+    order = sorted(range(len(jobs)), key=lambda i: -len(jobs[i][2][1]) * jobs[i][2][0]["batch_size"])  # big first
+    ctx = mp.get_context("spawn")  # fork after torch's thread pools start can deadlock
+    with ctx.Pool(min(workers, len(jobs)), initializer=_init_worker,
+                  initargs=(log.getEffectiveLevel(), plugins)) as pool:
+        done = list(tqdm(pool.imap(_solve, [jobs[i] for i in order]), total=len(jobs), desc="gia jobs",
+                         disable=not progress, leave=False))
+        pool.close()
+        pool.join()
+    out: list[Any] = [None] * len(jobs)
+    for i, res in zip(order, done, strict=True):
+        out[i] = res
+    return out
+
+
 def run_gia(target: TrainedModel, recipe: Recipe, windows: WindowSet, train_idx: np.ndarray,
             cfg: GiaRunConfig, *, progress: bool = False) -> GiaResult:
-    rng = np_rng(recipe.seed, "gia", "batches")
-    picks = [rng.choice(train_idx, size=cfg.batch_size, replace=False) for _ in range(cfg.n_batches)]
-    pool = np.setdiff1d(np.arange(len(windows)), np.concatenate(picks))
-    distract = windows.inputs(np.sort(rng.choice(pool, size=min(cfg.n_distractors, len(pool)), replace=False)))
-    chance = chance_rs(windows.inputs(np.sort(rng.choice(pool, size=min(2000, len(pool)), replace=False))),
-                       n_pairs=1000, rng=rng)
-    numbers: dict[tuple[str, str], dict[str, float]] = {}
-    recon: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    rng = np_rng(recipe.seed, "gia", "windows")
+    head = cfg.headline_for(recipe.defense)
     names = cfg.attacks_for(recipe.defense)
-    attacks = {n: GIA_ATTACKS[n](GIA_ATTACKS[n].config_cls.from_dict(cfg.attack_settings.get(n, {})))
-               for n in names}
+    sizes = {cfg.batch_size: cfg.n_windows}  # B -> windows attacked per checkpoint
+    if cfg.multi_batch_size:
+        sizes[cfg.multi_batch_size] = cfg.n_multi_windows
+    need = sum(sizes.values()) * len(cfg.checkpoints)
+    picked = draw_windows(windows, train_idx, need, rng)
+    draws, at = {}, 0
+    for ckpt in cfg.checkpoints:
+        for b, n in sizes.items():
+            draws[(ckpt, b)] = picked[at:at + n].reshape(n // b, b)  # (n,) -> (n_b, B)
+            at += n
+    pool_idx = np.setdiff1d(np.arange(len(windows)), picked)
+    per_rec = int(np.bincount(windows.rec).max())
+    pool_idx = np.sort(rng.choice(pool_idx, size=min(cfg.n_distractors + per_rec, len(pool_idx)), replace=False))
+    ref = Reference.build(windows, picked, pool_idx, cfg.n_distractors)
+    chance = chance_rs(windows.inputs(np.sort(rng.choice(pool_idx, size=min(2000, len(pool_idx)), replace=False))),
+                       n_pairs=1000, rng=rng, groups=windows.rec[pool_idx])
+
+    jobs, keys, truth = [], [], {}
     for ckpt in cfg.checkpoints:
         model, defense = _weights(target, recipe, ckpt)
-        per_batch: dict[str, list[dict[str, float]]] = {n: [] for n in names}
-        for b, idx in enumerate(picks):
-            x, y = windows.batch(np.sort(idx))
-            # one released update per batch, attacked by every attack
-            obs, _truth = observe(model, defense, x, y, generator=torch_gen(recipe.seed, "gia", ckpt, b))
-            for name, attack in attacks.items():
-                with tqdm(desc=f"gia {name} [{ckpt}, batch {b}]", disable=not progress, leave=False) as bar:
-                    out = attack.run(obs, generator=torch_gen(recipe.seed, "gia", name, ckpt, b),
-                                     callback=lambda r, st, o, bar=bar: bar.update(1))
-                s = score(out.x_hat.detach().numpy(), out.y_hat.detach().numpy(), x.numpy(), y.numpy(),
-                          distract, threshold=cfg.threshold)
-                per_batch[name].append(s.summary())
-                if b == 0 and ckpt == cfg.checkpoints[-1]:
-                    recon[name] = (out.x_hat.detach().numpy()[0], x.numpy()[0])
-        for name in names:
-            numbers[(name, ckpt)] = {k: float(np.mean([p[k] for p in per_batch[name]]))
-                                     for k in per_batch[name][0]}
-    best = max(names, key=lambda a: np.mean([numbers[(a, c)]["rs"] for c in cfg.checkpoints]))
-    best_x, true_x = recon[best]
-    return GiaResult(numbers, best, chance, {"x_hat": best_x, "x": true_x})
+        for b, idx in ((b, draws[(ckpt, b)]) for b in sizes):
+            obs = []
+            for k, batch in enumerate(idx):
+                x, y = windows.batch(batch)
+                o, _ = observe(model, defense, x, y, generator=torch_gen(recipe.seed, "gia", ckpt, b, k))
+                obs.append(o)
+            x, y = windows.batch(idx.ravel())
+            truth[(ckpt, b)] = (x.numpy().reshape(*idx.shape, *x.shape[1:]), y.numpy().reshape(*idx.shape, 2))
+            for name in names:
+                if b != cfg.batch_size and name != head:
+                    continue  # the B > 1 setting is the headline attack's
+                n = len(obs) if name == head else cfg.n_detail // b
+                if n == 0:
+                    continue
+                seeds = [derive(recipe.seed, "gia", name, ckpt, b, k) for k in range(n)]
+                jobs.append((name, cfg.attack_settings.get(name, {}), _pack(obs[:n]), seeds))
+                keys.append((name, ckpt, b))
+    results = _run_jobs(jobs, cfg.workers, progress, tuple(recipe.plugins))
+
+    numbers, per_window = {}, {}
+    for (name, ckpt, b), (x_hat, y_hat) in zip(keys, results, strict=True):
+        x, y = truth[(ckpt, b)]
+        n = len(x_hat)
+        found = score_setting(x_hat, y_hat, x[:n], y[:n], draws[(ckpt, b)][:n], windows, ref,
+                              threshold=cfg.threshold, null_shifts=cfg.null_shifts)
+        per_window[(name, ckpt, b)] = found
+        boot = np_rng(recipe.seed, "gia", "boot", name, ckpt, b)
+        numbers[(name, ckpt, b)] = summarize(found, n_boot=cfg.n_boot, rng=boot)
+    pooled = {k: np.concatenate([per_window[(head, c, cfg.batch_size)][k] for c in cfg.checkpoints])
+              for k in per_window[(head, cfg.checkpoints[0], cfg.batch_size)]}
+    headline = summarize(pooled, n_boot=cfg.n_boot, rng=np_rng(recipe.seed, "gia", "boot", "headline"))
+    last = keys.index((head, cfg.checkpoints[-1], cfg.batch_size))
+    example = {"x_hat": results[last][0][0, 0], "x": truth[(cfg.checkpoints[-1], cfg.batch_size)][0][0, 0]}
+    return GiaResult(numbers, headline, head, chance, example)
 
 
 def run_family(bank: Bank, cfg: GiaRunConfig) -> FamilyResult:
-    """The family's entry point: every attack at every checkpoint, the headline ('gia.best')."""
+    """The family's entry point: every attack and setting at every checkpoint, the headline ('gia.best')."""
     gia = run_gia(bank.target, bank.recipe, bank.windows, bank.train_idx, cfg, progress=bank.progress)
-    out = [Measure(schema.gia_component(a, ckpt), k, v) for (a, ckpt), nums in gia.numbers.items()
+    out = [Measure(schema.gia_component(a, ckpt, b), k, v) for (a, ckpt, b), nums in gia.numbers.items()
            for k, v in nums.items()]
-    head = gia.headline()
-    out += [Measure(schema.GIA_BEST, "similarity", head["rs"]), Measure(schema.GIA_BEST, "success", head["success"]),
-            Measure(schema.GIA_BEST, "label_error", head["label_error"], "m/s"),
-            Measure(schema.GIA_BEST, "attack", gia.best), Measure(schema.GIA, "chance_rs", gia.chance_rs)]
+    h = gia.headline
+    out += [Measure(schema.GIA_BEST, "similarity", h["rs"]), Measure(schema.GIA_BEST, "attack", gia.attack),
+            Measure(schema.GIA_BEST, "label_error", h["label_error"], "m/s"),
+            Measure(schema.GIA, "chance_rs", gia.chance_rs)]
+    out += [Measure(schema.GIA_BEST, k, h[k]) for k in (
+        "success", "success_lo", "success_hi", "n", "n_recordings", "rs_lo", "rs_hi", "rs_null", "rs_excess",
+        "rs_excess_lo", "rs_excess_hi", "success_null", "identified", "identified_rec", "identified_rec_null",
+        "rs_distractor")]
     return FamilyResult(out, {schema.ARRAY_GIA: gia.example})
