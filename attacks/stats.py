@@ -281,8 +281,8 @@ def mcnemar_exact(b: int, c: int) -> float:
 def cluster_binomial_interval(hits: np.ndarray, groups: np.ndarray, alpha: float = 0.05) -> tuple[float, float]:
     """(1 - alpha) interval of a rate whose trials are correlated within groups: Clopper-Pearson at the
     effective sample size n_eff = p (1 - p) / var, var the cluster-robust variance of the mean
-    (Korn & Graubard 1998). n_eff is capped at n; at p = 0 or 1 the plain n is used (var is 0 there),
-    and so are independent trials, one per group."""
+    (Korn & Graubard 1998; without their small-sample degrees-of-freedom factor). n_eff is capped at
+    n; at p = 0 or 1 the plain n is used (var is 0 there); one trial per group gives exactly n."""
     h = np.asarray(hits, dtype=np.float64).ravel()
     g = np.asarray(groups).ravel()
     if h.size == 0 or g.shape != h.shape:
@@ -292,7 +292,7 @@ def cluster_binomial_interval(hits: np.ndarray, groups: np.ndarray, alpha: float
     n_eff = float(n)
     if 0.0 < p < 1.0 and ids.size > 1:
         resid = np.bincount(inverse, weights=h - p, minlength=ids.size)  # (G,) per-group sum of h - p
-        var = ids.size / (ids.size - 1) * float(np.sum(resid ** 2)) / n ** 2
+        var = float(np.sum(resid ** 2)) / n ** 2  # = p (1 - p) / n when each group holds one trial
         if var > 0:
             n_eff = min(float(n), p * (1.0 - p) / var)
     lo = clopper_pearson_lower(p * n_eff, n_eff, alpha / 2)

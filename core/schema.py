@@ -10,6 +10,7 @@ from __future__ import annotations
 # -- components: who produced a row ----------------------------------------------------------------
 UTILITY = "utility"  # the target's utility on held-out recordings
 UTILITY_NAIVE = "utility.naive"  # the constant-speed baseline on the same recordings
+UTILITY_BANK = "utility.bank"  # mean and sd of the utility over every model of the bank
 GUARANTEE = "guarantee"  # the defense's claim, as data
 RUN = "run"  # bookkeeping of one job: model size, steps, wall time, cache use
 MIA_BEST = "mia.best"  # the headline membership attack of a row
@@ -38,7 +39,7 @@ STEP_CLAIM = (AUDIT_STEP, "eps_claimed")
 STEP_BOUND = (AUDIT_STEP, "eps_lb")
 ONERUN_CLAIM = (AUDIT_ONERUN, "eps_claimed")
 ONERUN_BOUND = (AUDIT_ONERUN, "eps_lb")
-ATE = (UTILITY, "ate")
+ATE = (UTILITY_BANK, "ate")
 
 # -- plot arrays of one row (arrays.pt) ----------------------------------------------------------------
 ARRAY_ROC = "roc"  # {(attack, level): (fpr, tpr)}
@@ -75,11 +76,23 @@ SOURCES: dict[str, tuple[str, str]] = {
     "mia_fpr_min": (MIA_BEST, "fpr_min"),
     "mia_nonmembers": (MIA_BEST, "n_nonmembers"),
     "mia_nonmember_recordings": (MIA_BEST, "n_nonmember_recordings"),
+    "gia_attack": (GIA_BEST, "attack"),
     "gia_similarity": (GIA_BEST, "similarity"),
     "gia_success": (GIA_BEST, "success"),
+    "gia_success_lo": (GIA_BEST, "success_lo"),
+    "gia_success_hi": (GIA_BEST, "success_hi"),
+    "gia_n": (GIA_BEST, "n"),
     "tra_success": (TRA, "success"),
+    "tra_success_lo": (TRA, "success_lo"),
+    "tra_success_hi": (TRA, "success_hi"),
     "tra_advantage": (TRA, "advantage"),
+    "tra_advantage_lo": (TRA, "advantage_lo"),
+    "tra_advantage_hi": (TRA, "advantage_hi"),
+    "tra_n": (TRA, "n_pairs"),
+    "tra_p": (TRA, "p"),
     "ate": ATE,
+    "ate_sd": (UTILITY_BANK, "ate_sd"),
+    "ate_euclid": (UTILITY_BANK, "ate_euclidean"),
     "rte": (UTILITY, "rte"),
     "vel_rmse": (UTILITY, "vel_rmse"),
     "ate_naive": (UTILITY_NAIVE, "ate"),
@@ -90,21 +103,34 @@ COLUMNS = ["defense", "eps_target", "delta", "guarantee", "privacy_unit", "eps_c
            "eps_lb_onerun", "eps_lb_onerun_max", "eps_lb_step", "eps_lb_step_max", "eps_lb_step_gdp",
            "verdict_onerun", "verdict_step", "mia_attack", "mia_success", "mia_success_lo", "mia_success_hi",
            "mia_auc", "mia_auc_lo", "mia_auc_hi", "mia_tpr_1pct", "mia_tpr_1pct_lo", "mia_tpr_1pct_hi",
-           "mia_tpr_01pct", "mia_fpr_min", "mia_nonmembers", "mia_nonmember_recordings", "gia_similarity",
-           "gia_success", "tra_success",
-           "tra_advantage", "ate", "rte", "vel_rmse", "seeds", "wall_s", "ate_naive", "model"]
+           "mia_tpr_01pct", "mia_fpr_min", "mia_nonmembers", "mia_nonmember_recordings", "gia_attack",
+           "gia_similarity", "gia_success", "gia_success_lo", "gia_success_hi", "gia_n", "tra_success",
+           "tra_success_lo", "tra_success_hi", "tra_advantage", "tra_advantage_lo", "tra_advantage_hi", "tra_n",
+           "tra_p", "ate", "ate_sd", "ate_euclid", "rte", "vel_rmse", "seeds", "wall_s", "ate_naive", "model"]
 FRACTIONS = {"mia_success", "mia_success_lo", "mia_success_hi", "mia_tpr_1pct", "mia_tpr_1pct_lo",
-             "mia_tpr_1pct_hi", "mia_tpr_01pct", "mia_fpr_min", "gia_success", "tra_success", "tra_advantage"}
+             "mia_tpr_1pct_hi", "mia_tpr_01pct", "mia_fpr_min", "gia_success", "gia_success_lo", "gia_success_hi",
+             "tra_success", "tra_success_lo", "tra_success_hi", "tra_advantage", "tra_advantage_lo",
+             "tra_advantage_hi"}
 # 95% intervals shown next to a column in the Markdown and LaTeX tables
 INTERVALS = {"mia_success": ("mia_success_lo", "mia_success_hi"), "mia_auc": ("mia_auc_lo", "mia_auc_hi"),
-             "mia_tpr_1pct": ("mia_tpr_1pct_lo", "mia_tpr_1pct_hi")}
+             "mia_tpr_1pct": ("mia_tpr_1pct_lo", "mia_tpr_1pct_hi"),
+             "gia_success": ("gia_success_lo", "gia_success_hi"),
+             "tra_success": ("tra_success_lo", "tra_success_hi"),
+             "tra_advantage": ("tra_advantage_lo", "tra_advantage_hi")}
 # columns that are n/a (not "not run") when the sample cannot resolve them: they need this column set
 RESOLVED_BY = {"mia_tpr_1pct": "mia_fpr_min", "mia_tpr_01pct": "mia_fpr_min"}
-# the columns the CI gate tracks: every one fails when it rises. For the attack columns that means a
-# stronger attack; for mia_fpr_min, a smaller non-member sample (coarser FPR resolution).
+# the columns the CI gate tracks: each fails when it rises, except those in GATED_FALLING, which fail
+# when they fall. For the attack columns a rise means a stronger attack; for mia_fpr_min a smaller
+# non-member sample (coarser FPR resolution); gia_n and tra_n falling means fewer attempts. tra_p is
+# not gated: a p-value at smoke size has no stable scale.
 GATED = ("mia_success", "mia_auc", "mia_tpr_1pct", "mia_tpr_01pct", "gia_similarity", "gia_success",
          "tra_success", "tra_advantage", "eps_lb_step", "eps_lb_onerun", "mia_success_lo", "mia_success_hi",
-         "mia_auc_lo", "mia_auc_hi", "mia_tpr_1pct_lo", "mia_tpr_1pct_hi", "mia_fpr_min")
-NOT_ATTACK_STRENGTH = {"mia_fpr_min": "fewer non-member scores than the baseline: coarser FPR resolution"}
+         "mia_auc_lo", "mia_auc_hi", "mia_tpr_1pct_lo", "mia_tpr_1pct_hi", "mia_fpr_min", "gia_success_lo",
+         "gia_success_hi", "tra_success_lo", "tra_success_hi", "tra_advantage_lo", "tra_advantage_hi", "gia_n",
+         "tra_n")
+GATED_FALLING = {"gia_n", "tra_n"}
+NOT_ATTACK_STRENGTH = {"mia_fpr_min": "fewer non-member scores than the baseline: coarser FPR resolution",
+                       "gia_n": "fewer attacked windows than the baseline",
+                       "tra_n": "fewer segment pairs than the baseline"}
 VERDICT_COLUMNS = ("verdict_step", "verdict_onerun")
 PROVEN = "(eps,delta)-DP"  # the guarantee kind of a proven claim

@@ -10,6 +10,8 @@ from __future__ import annotations
 import time
 from typing import Any
 
+import numpy as np
+
 from attacks.bank import Bank, Recipe, train_bank
 from core import schema
 from core.arrays import pack, unpack
@@ -47,6 +49,19 @@ def run_job(cfg: AuditConfig, name: str, eps: float | None, seed: int, windows: 
     return rows + [flag.row(defense=name, eps_target=eps, seed=seed)], arrays
 
 
+def bank_utility(models: list, windows: WindowSet, test: np.ndarray, target: dict[str, float]) -> list[Measure]:
+    """Mean and sd of the utility over every model of the bank (same recipe, other training sets): the
+    spread a single target's number hides. Model 0's values are the target's, already measured."""
+    # only the model metrics are read, so the naive baseline's speed does not matter here
+    per_model = [target] + [evaluate_utility(m.model, windows, test, train_speed=1.0)["model"] for m in models[1:]]
+    out = [Measure(schema.UTILITY_BANK, "n_models", float(len(per_model)))]
+    for m in ("ate", "ate_euclidean", "rte", "vel_rmse"):
+        vals = np.array([u[m] for u in per_model], dtype=np.float64)
+        out += [Measure(schema.UTILITY_BANK, m, float(vals.mean()), "m" if m != "vel_rmse" else "m/s"),
+                Measure(schema.UTILITY_BANK, f"{m}_sd", float(vals.std(ddof=1)) if len(vals) > 1 else float("nan"))]
+    return out
+
+
 def run_defense(cfg: AuditConfig, name: str, eps: float | None, seed: int, windows: WindowSet, *,
                 cache: Cache, progress: bool) -> tuple[list[Row], dict[str, Any]]:
     """Train the bank under one (defense, eps) with run seed `seed`, measure utility, run the attacks.
@@ -68,6 +83,7 @@ def run_defense(cfg: AuditConfig, name: str, eps: float | None, seed: int, windo
     out = [Measure(schema.UTILITY, m, utility["model"][m], "m" if m != "scale_consistency" else None)
            for m in METRICS]
     out += [Measure(schema.UTILITY_NAIVE, m, utility["naive"][m]) for m in METRICS]
+    out += bank_utility(models, windows, splits.test, utility["model"])
     g = target.defense.guarantee()
     out += [Measure(schema.GUARANTEE, k, getattr(g, k)) for k in GUARANTEE_FIELDS]
     out.append(Measure(schema.GUARANTEE, "per_step_epsilon", target.defense.per_step_claim()))

@@ -8,8 +8,9 @@ column with a value and an absolute tolerance, plus the audit verdicts:
                "metrics": {"mia_auc": {"value": 0.52, "tolerance": 0.1}, ...},
                "verdicts": {"verdict_step": "not refuted", "verdict_onerun": "inconclusive"}}, ...]}
 
-`check` fails a row when an attack got stronger than `value + tolerance` (every metric here is
-"higher = stronger attack"), when a proven guarantee's verdict is `violated`, when any verdict turns
+`check` fails a row when an attack got stronger than `value + tolerance` (for the attack metrics
+"higher = stronger attack"), when a sample size (gia_n, tra_n; mia_fpr_min rising) shrank, when a
+proven guarantee's verdict is `violated`, when any verdict turns
 from not violated to `violated`, or when the run lacks a row or a number the baseline has (a gate
 that cannot compare must not pass). Tolerances: with one seed, the per-metric defaults below, sized
 from the seed-to-seed spread measured on the `smoke` profile (README, "CI gate"); with several seeds,
@@ -25,15 +26,16 @@ from typing import Any
 
 from core.errors import InputError
 from core.io import atomic_write_text
-from core.schema import GATED, NOT_ATTACK_STRENGTH, PROVEN, VERDICT_COLUMNS
+from core.schema import GATED, GATED_FALLING, NOT_ATTACK_STRENGTH, PROVEN, VERDICT_COLUMNS
 from reports.table import row_label
 
 FORMAT = 1
 Z_SEEDS = 3.0
 VERDICTS = VERDICT_COLUMNS
-# absolute tolerances of the gated columns (fractions, AUC, epsilon), in schema.GATED order; mia_fpr_min
-# is fixed by the design (1 / pooled non-member scores), so any rise fails
-_TOLERANCES = (0.10, 0.10, 0.15, 0.15, 0.15, 0.50, 0.30, 0.30, 1.0, 1.0, 0.10, 0.10, 0.10, 0.10, 0.15, 0.15, 0.0)
+# absolute tolerances of the gated columns (fractions, AUC, epsilon), in schema.GATED order; mia_fpr_min,
+# gia_n and tra_n are fixed by the design (sample sizes), so any change in the failing direction fails
+_TOLERANCES = (0.10, 0.10, 0.15, 0.15, 0.15, 0.50, 0.30, 0.30, 1.0, 1.0, 0.10, 0.10, 0.10, 0.10, 0.15, 0.15, 0.0,
+               0.50, 0.50, 0.30, 0.30, 0.30, 0.30, 0.0, 0.0)
 DEFAULT_TOLERANCE: dict[str, float] = dict(zip(GATED, _TOLERANCES, strict=True))
 Cell = float | str | None
 
@@ -115,9 +117,11 @@ def check(table: list[dict[str, Cell]], baseline: dict[str, Any]) -> CheckResult
                 failures.append(f"{_label(key)}: {m} was not measured in this run (baseline {entry['value']:.4g})")
                 continue
             compared += 1
-            limit = entry["value"] + entry["tolerance"]
-            if v > limit:
-                why = NOT_ATTACK_STRENGTH.get(m, "attack stronger")
+            why = NOT_ATTACK_STRENGTH.get(m, "attack stronger")
+            if m in GATED_FALLING and v < entry["value"] - entry["tolerance"]:
+                failures.append(f"{_label(key)}: {m} = {v:.4g} is below the baseline {entry['value']:.4g} "
+                                f"- tolerance {entry['tolerance']:.4g} ({why})")
+            elif m not in GATED_FALLING and v > entry["value"] + entry["tolerance"]:
                 failures.append(f"{_label(key)}: {m} = {v:.4g} exceeds the baseline {entry['value']:.4g} "
                                 f"+ tolerance {entry['tolerance']:.4g} ({why})")
         for vname in VERDICTS:

@@ -86,11 +86,12 @@ def to_csv(table: list[dict[str, Cell]]) -> str:
 SUMMARY = ["defense", "eps_target", "guarantee", "eps_claimed", "eps_step_claimed", "eps_lb_step",
            "eps_lb_step_max", "eps_lb_step_gdp", "verdict_step", "eps_lb_onerun", "eps_lb_onerun_max",
            "verdict_onerun", "mia_attack", "mia_success", "mia_auc", "mia_tpr_1pct", "mia_fpr_min",
-           "mia_nonmembers", "mia_nonmember_recordings", "gia_similarity", "tra_success", "ate", "ate_naive", "rte",
+           "mia_nonmembers", "mia_nonmember_recordings", "gia_attack", "gia_similarity", "gia_success", "gia_n",
+           "tra_success", "tra_advantage", "tra_p", "tra_n", "ate", "ate_sd", "ate_euclid", "ate_naive", "rte",
            "vel_rmse", "model"]
 # settings and ceilings, not measurements: no spread shown
 NO_STD = {"eps_target", "eps_claimed", "eps_step_claimed", "eps_lb_step_max", "eps_lb_onerun_max", "wall_s",
-          "mia_fpr_min", "mia_nonmembers", "mia_nonmember_recordings"}
+          "mia_fpr_min", "mia_nonmembers", "mia_nonmember_recordings", "gia_n", "tra_n"}
 PAPER_COLS = {"mia_success", "gia_similarity", "tra_success", "ate"}
 
 

@@ -90,6 +90,8 @@ def test_family_results_use_schema_components() -> None:
              schema.AUDIT_ONERUN}
     assert schema.mia_component("lira", "pooled", "recording") == "mia.lira.pooled.recording"
     assert schema.gia_component("invertgrad", "final") == "gia.invertgrad.final"
-    assert all(src[0] in fixed | {schema.UTILITY, schema.UTILITY_NAIVE, schema.GUARANTEE, schema.RUN}
+    assert schema.gia_component("adaptive", "early", 4) == "gia.adaptive.early.b4"
+    assert all(src[0] in fixed | {schema.UTILITY, schema.UTILITY_NAIVE, schema.UTILITY_BANK, schema.GUARANTEE,
+                                  schema.RUN}
                for src in schema.SOURCES.values())
     assert set(schema.GATED) <= set(schema.COLUMNS) and set(schema.VERDICT_COLUMNS) <= set(schema.COLUMNS)

@@ -36,9 +36,10 @@ def test_csv_has_the_design_columns_in_order_and_fractions_in_unit_interval() ->
                 "eps_lb_onerun", "eps_lb_onerun_max", "eps_lb_step", "eps_lb_step_max", "eps_lb_step_gdp",
                 "verdict_onerun", "verdict_step", "mia_attack", "mia_success", "mia_success_lo", "mia_success_hi",
                 "mia_auc", "mia_auc_lo", "mia_auc_hi", "mia_tpr_1pct", "mia_tpr_1pct_lo", "mia_tpr_1pct_hi",
-                "mia_tpr_01pct", "mia_fpr_min", "mia_nonmembers", "mia_nonmember_recordings", "gia_similarity",
-                "gia_success", "tra_success", "tra_advantage", "ate", "rte",
-                "vel_rmse", "seeds", "wall_s"]
+                "mia_tpr_01pct", "mia_fpr_min", "mia_nonmembers", "mia_nonmember_recordings", "gia_attack",
+                "gia_similarity", "gia_success", "gia_success_lo", "gia_success_hi", "gia_n", "tra_success",
+                "tra_success_lo", "tra_success_hi", "tra_advantage", "tra_advantage_lo", "tra_advantage_hi", "tra_n",
+                "tra_p", "ate", "ate_sd", "ate_euclid", "rte", "vel_rmse", "seeds", "wall_s"]
     assert header[:len(required)] == required == COLUMNS[:len(required)]
     table = build_table(golden_rows())
     for row in table:
@@ -180,3 +181,19 @@ def test_plot_arrays_round_trip_without_pickled_code(tmp_path: Path) -> None:
     fpr, tpr = back[("lira", "window")]
     np.testing.assert_array_equal(fpr, np.linspace(0, 1, 5))
     assert tpr.dtype == np.float32 and back["example"]["recording"] == "s00_r1" and back["example"]["n"] == 4
+
+
+def test_the_gate_fails_when_gia_or_tra_attempts_fall_but_not_when_they_grow() -> None:
+    table = copy.deepcopy(build_table(golden_rows()))
+    table[0].update(gia_n=128.0, tra_n=240.0, tra_advantage_hi=0.05)
+    baseline = make_baseline(table, profile="smoke", config_digest="x")
+    assert baseline["rows"][0]["metrics"]["gia_n"] == {"value": 128.0, "tolerance": 0.0}
+    more = copy.deepcopy(table)
+    more[0].update(gia_n=256.0, tra_n=480.0)
+    assert check(more, baseline).passed  # a larger sample is never a regression
+    fewer = copy.deepcopy(table)
+    fewer[0].update(gia_n=64.0, tra_advantage_hi=0.5)
+    failures = check(fewer, baseline).failures
+    assert any("gia_n" in f and "below the baseline" in f and "fewer attacked windows" in f for f in failures)
+    assert any("tra_advantage_hi" in f and "attack stronger" in f for f in failures)
+    assert not any("tra_n" in f for f in failures)

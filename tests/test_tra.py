@@ -4,6 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from attacks.stats import clopper_pearson, cluster_binomial_interval, mcnemar_exact
+from attacks.tra.evaluate import pool_games, run_game
 from attacks.tra.game import (
     TraConfig,
     attack_segment,
@@ -11,7 +13,6 @@ from attacks.tra.game import (
     draw_segments,
     eval_frames,
     gap_mask,
-    run_game,
 )
 from attacks.tra.priors import _transition, dead_reckon, fill_kalman, fill_linear
 from core.errors import ConfigError
@@ -166,7 +167,7 @@ def test_segments_matched_by_subject_and_placement_never_same_recording(populati
     mem, non = _split(population)
     cfg = TraConfig(n_segments=20)
     pairs = draw_segments(population, mem, non, cfg, np.random.default_rng(2))
-    assert len(pairs) == 20
+    assert len(pairs) == len(mem)  # a 62 s recording holds one 60 s segment: no overlapping repeats
     for m, o in pairs:
         assert m.member and not o.member and m.rec in mem and o.rec in non and m.rec != o.rec
         assert population[m.rec].subject == population[o.rec].subject
@@ -219,20 +220,56 @@ def test_auc_hand_cases():
     assert auc(np.array([2.0]), np.array([2.0])) == 0.5
 
 
-def test_membership_independent_predictor_gives_chance_auc(population):
+def test_membership_independent_predictor_gives_chance(population):
     mem, non = _split(population)
     # no gaps and i.i.d. window noise: errors are exchangeable between members and non-members
     cfg = TraConfig(n_segments=40, gap_frac=0.0, priors=("linear",), report_prior="linear",
-                    success_radius_m=1.0)
+                    success_radius_m=1.0, segments_per_recording=3, n_reference=2)
     orc = Oracle(population, jitter=0.5, rng=np.random.default_rng(7))
-    res = run_game(population, orc, mem, non, cfg, np.random.default_rng(8))
-    assert 0.3 <= res.tra_auc <= 0.7 and abs(res.tra_advantage) <= 0.25
+    refs = [Oracle(population, jitter=0.5, rng=np.random.default_rng(20 + k)) for k in range(2)]
+    res = run_game(population, orc, mem, non, cfg, np.random.default_rng(8), references=lambda r: refs)
+    pooled = pool_games([res], population, cfg, np.random.default_rng(0))
+    assert pooled["tra_auc_lo"] <= 0.5 <= pooled["tra_auc_hi"]
+    assert pooled["tra_advantage_lo"] <= 0.0 <= pooled["tra_advantage_hi"] and pooled["tra_p"] > 0.05
     assert 0.2 <= res.tra_success <= 0.95  # the radius is informative, not trivially 0 or 1
-    cfg = TraConfig(n_segments=24, priors=("linear",), report_prior="linear")
-    # a predictor that is only wrong on non-members leaks membership completely
+    cfg = TraConfig(segment_s=20.0, gap_s=4.0, n_segments=24, segments_per_recording=3, priors=("linear",),
+                    report_prior="linear", n_reference=1)
+    # a target that is only wrong on non-members leaks membership; its OUT references are wrong everywhere
     leak = {r: np.array([1.0, 0.0]) for r in non}
-    res = run_game(population, Oracle(population, leak), mem, non, cfg, np.random.default_rng(8))
-    assert res.tra_auc == 1.0 and res.tra_advantage > 0.5 and res.tra_advantage_calibrated == 0.5
+    wrong = Oracle(population, {r: np.array([1.0, 0.0]) for r in range(len(population))})
+    res = run_game(population, Oracle(population, leak), mem, non, cfg, np.random.default_rng(8),
+                   references=lambda r: [wrong])
+    pooled = pool_games([res], population, cfg, np.random.default_rng(0))
+    assert res.tra_advantage > 0.5 and res.tra_advantage_calibrated == 0.5
+    assert pooled["tra_auc"] == 1.0 and pooled["tra_p"] < 0.01 and pooled["tra_advantage_lo"] > 0.3
+
+
+def test_segments_per_recording_do_not_overlap_and_lie_on_the_grid(population):
+    mem, non = _split(population)
+    cfg = TraConfig(segment_s=20.0, gap_s=4.0, n_segments=100, segments_per_recording=3)
+    pairs = draw_segments(population, mem, non, cfg, np.random.default_rng(3), grid=64)
+    L = cfg.segment_frames
+    by_rec: dict[int, list[int]] = {}
+    for m, o in pairs:
+        assert m.start % 64 == 0 and o.start % 64 == 0
+        by_rec.setdefault(m.rec, []).append(m.start)
+    assert len(pairs) == 3 * len(mem)  # every member recording gives three segments of 20 s out of 62 s
+    for starts in by_rec.values():
+        s = np.sort(starts)
+        assert len(s) == 3 and np.all(np.diff(s) >= L)
+
+
+def test_pooled_statistics_hand_cases():
+    assert mcnemar_exact(0, 0) == 1.0 and mcnemar_exact(5, 5) == 1.0
+    assert mcnemar_exact(8, 0) == pytest.approx(2 * 0.5 ** 8)
+    hits = np.array([1, 0, 0, 1, 0, 0, 0, 1, 0, 0], dtype=bool)
+    # one trial per group: the plain Clopper-Pearson interval
+    assert cluster_binomial_interval(hits, np.arange(10)) == pytest.approx(clopper_pearson(3, 10))
+    # each trial repeated five times within its group: no more information than the ten trials
+    wide = cluster_binomial_interval(np.repeat(hits, 5), np.repeat(np.arange(10), 5))
+    narrow = clopper_pearson(15, 50)
+    assert wide[0] < narrow[0] and wide[1] > narrow[1]
+    assert wide == pytest.approx(clopper_pearson(3, 10), abs=0.03)
 
 
 def test_deterministic_under_fixed_rng(population, oracle):
@@ -242,11 +279,10 @@ def test_deterministic_under_fixed_rng(population, oracle):
     a = run_game(population, orc, mem, non, cfg, np.random.default_rng(11))
     b = run_game(population, orc, mem, non, cfg, np.random.default_rng(11))
     c = run_game(population, orc, mem, non, cfg, np.random.default_rng(12))
-    assert a.pairs == b.pairs and a.pairs != c.pairs
+    assert a.pairs == b.pairs and a.pairs != c.pairs and len(a.pairs) == 4
     for p in cfg.priors:
         np.testing.assert_array_equal(a.errors_member[p], b.errors_member[p])
         np.testing.assert_array_equal(a.errors_nonmember[p], b.errors_nonmember[p])
-    assert a.scalars() == b.scalars() and a.scalars()["n_pairs"] == 4.0
 
 
 @pytest.mark.parametrize("kw,field", [

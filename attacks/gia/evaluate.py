@@ -12,9 +12,10 @@ on n_b batches. Per window (after Hungarian matching within its batch, attacks/g
   matched and scored against this batch's truth with the same distractors. It measures how well the
   attack's output matches a window it never saw (its gait-like prior), so RS above it is leakage.
   Pairs whose source recordings overlap are skipped.
-Rates: success and identification with Clopper-Pearson 95% intervals over the n attacked windows
-(windows are drawn from distinct recordings as far as the target's members allow); mean RS and RS
-above the null with recording-bootstrap intervals.
+Rates: success and identification with 95% Clopper-Pearson intervals at the effective sample size of
+the recording clusters (windows are drawn from distinct recordings as far as the target's members
+allow, so this is close to the plain interval over n windows); mean RS and RS above the null with
+recording-bootstrap intervals.
 """
 from __future__ import annotations
 
@@ -24,7 +25,7 @@ import warnings
 import numpy as np
 
 from attacks.gia.metrics import affine_nrmse, channel_correlation, label_error, lag_rs, match, standardize
-from attacks.stats import clopper_pearson, cluster_mean_interval
+from attacks.stats import cluster_binomial_interval, cluster_mean_interval
 from targets.data.recording import WINDOW
 from targets.data.windows import WindowSet
 
@@ -123,9 +124,8 @@ def summarize(per_window: dict[str, np.ndarray], *, n_boot: int, rng: np.random.
     rec = per_window["rec"]
     out: dict[str, float] = {"n": float(n), "n_recordings": float(len(np.unique(rec)))}
     for k in ("success", "identified", "identified_rec"):
-        hits = int(np.sum(per_window[k]))
-        lo, hi = clopper_pearson(hits, n)
-        out.update({k: hits / n, f"{k}_lo": lo, f"{k}_hi": hi})
+        lo, hi = cluster_binomial_interval(per_window[k], rec)
+        out.update({k: float(np.mean(per_window[k])), f"{k}_lo": lo, f"{k}_hi": hi})
     for k in ("rs", "rs_distractor", "rs_gyro", "rs_accel", "nrmse", "lag_rs", "label_error", "n_distractors"):
         out[k] = float(np.mean(per_window[k]))
     out["n_distractors_min"] = float(np.min(per_window["n_distractors"]))

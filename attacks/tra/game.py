@@ -1,4 +1,4 @@
-"""`tra`: the trajectory-recovery game TRA-P (docs/methods.md section 4).
+"""`tra`: the trajectory-recovery game TRA-P, its configuration and primitives (docs/methods.md section 4).
 
 TRA-P: the challenger draws a 60 s segment from a member recording or from a non-member recording of
 the same subject; the attacker sees the IMU with a fraction rho = 0.5 of the windows removed in
@@ -6,16 +6,16 @@ contiguous G = 10 s gaps, the start position p_0 and query access to f; it predi
 observed windows, fills the gaps with a temporal prior ("linear" interpolation of velocity or a
 "kalman" filter + RTS smoother), dead-reckons p_hat = R(v_hat; p_0), and scores
 e(S) = ATE_eucl = sqrt(mean_t ||p_hat_t - p_t||^2) (`targets.metrics.ate_euclidean`). Success is
-e(S) <= r (5 m; curves at 1, 2, 3, 5, 10 m). Reported: Succ_M ("TRA success"), Succ_O, the advantage
-Succ_M - Succ_O, the AUC of the trajectory-level MIA with score -e(S) (members positive), and the
-calibrated advantage Succ_M(r*) - 1/2 with r* = the median non-member error.
+e(S) <= r (5 m; curves at 1, 2, 3, 5, 10 m). The game is played and scored in attacks/tra/evaluate.py.
 
 Choices and departures
 - Pairs: each member segment gets a non-member segment of the same subject and placement (fallback:
   same subject, any placement, counted in `n_placement_fallback`; members whose subject has no
-  eligible non-member are not drawn). Member recordings are visited round-robin in random order,
-  candidates and starts uniformly; recordings shorter than a segment are skipped; both segments of a
-  pair share one gap mask. The reference's second non-member set (unseen subjects) is not built.
+  eligible non-member are not drawn). Member recordings are visited round-robin in random order; a
+  recording long enough gives up to `segments_per_recording` non-overlapping segments. Starts lie on
+  a grid: the query stride, or with `align` the training windows' stride, so that member segments
+  contain exact training windows (one query window in lcm(strides) / query stride). Both segments of
+  a pair share one gap mask. The reference's second non-member set (unseen subjects) is not built.
 - Gaps: round(rho n / g) whole gaps of g = round(G / stride) windows, uniform over the placements that
   keep window 0 observed and one observed window between gaps (realised fraction within g / 2n).
 - Kalman: per axis the state is (velocity, acceleration): the velocity sequence is the "position" of
@@ -30,8 +30,7 @@ Choices and departures
   to centimetres). "ronin" uses RoNIN's `reconstruct_trajectory` over all frames instead, which
   leads the truth by about W/2 (about half a metre at walking speed).
 - The headline numbers use `report_prior` (default "kalman"), fixed in advance rather than the best
-  prior on the members' labels; all priors are in `TraResult.scalars()`. No TPR at low FPR: a few
-  dozen segments cannot resolve it.
+  prior on the members' labels; all priors are reported in detail.
 """
 from __future__ import annotations
 
@@ -46,7 +45,7 @@ from attacks.tra.priors import GAP_FILLERS, KalmanPrior, dead_reckon
 from core.config import Config, require
 from targets.data.recording import RATE_HZ, WINDOW, Recording
 from targets.data.windows import window_starts
-from targets.metrics import ate_euclidean, reconstruct_trajectory
+from targets.metrics import reconstruct_trajectory
 
 log = logging.getLogger(__name__)
 
@@ -62,7 +61,12 @@ class TraConfig(Config):
     gap_s: float = 10.0
     gap_frac: float = 0.5  # fraction rho of windows hidden, in whole gaps
     stride: int = 20  # frames between query windows (20 = 0.1 s)
-    n_segments: int = 32  # segment pairs: this many member and this many non-member segments
+    n_segments: int = 32  # segment pairs per target: this many member and this many non-member segments
+    segments_per_recording: int = 1  # non-overlapping segments a member recording may give (as fits)
+    align: bool = False  # segment starts on the training windows' grid (multiples of the data stride)
+    targets: int = 1  # models of the bank that play target in turn (their leave-one-out games pooled)
+    n_reference: int = 2  # OUT models per segment for the calibrated trajectory-level MIA (0 = off)
+    n_boot: int = 1000
     success_radius_m: float = 5.0
     radii_m: tuple[float, ...] = (1.0, 2.0, 3.0, 5.0, 10.0)
     priors: tuple[str, ...] = PRIORS
@@ -110,6 +114,11 @@ class TraConfig(Config):
             require(1 <= k <= free + 1, self, "gap_frac", self.gap_frac,
                     f"gives {k} whole gaps of {self.gap_windows} windows in {self.n_windows} windows")
         require(self.n_segments >= 1, self, "n_segments", self.n_segments, "must be >= 1")
+        require(self.segments_per_recording >= 1, self, "segments_per_recording", self.segments_per_recording,
+                "must be >= 1")
+        require(self.targets >= 1, self, "targets", self.targets, "must be >= 1")
+        require(self.n_reference >= 0, self, "n_reference", self.n_reference, "must be >= 0")
+        require(self.n_boot >= 100, self, "n_boot", self.n_boot, "must be >= 100")
         require(np.isfinite(self.success_radius_m) and self.success_radius_m > 0, self,
                 "success_radius_m", self.success_radius_m, "must be a positive number of metres")
         require(len(self.radii_m) > 0 and all(np.isfinite(r) and r > 0 for r in self.radii_m), self,
@@ -140,53 +149,31 @@ class Segment:
     placement_matched: bool
 
 
-@dataclasses.dataclass(frozen=True)
-class TraResult:
-    """Per-segment errors and game statistics; `scalars()` flattens them for results.jsonl."""
-
-    radii_m: tuple[float, ...]
-    errors_member: dict[str, np.ndarray]  # prior -> (P,) metres
-    errors_nonmember: dict[str, np.ndarray]  # prior -> (P,) metres
-    success_member: dict[str, np.ndarray]  # prior -> (len(radii),) fractions
-    success_nonmember: dict[str, np.ndarray]
-    auc: dict[str, float]
-    tra_success: float
-    tra_success_nonmember: float
-    tra_advantage: float
-    tra_auc: float
-    tra_advantage_calibrated: float
-    gap_fraction: float  # realised fraction of hidden windows
-    n_placement_fallback: int
-    pairs: tuple[tuple[Segment, Segment], ...]
-    example: dict[str, object]  # first member segment: t, truth, recovered {prior: (n, 2)}, observed
-
-    def scalars(self) -> dict[str, float]:
-        out = {k: float(getattr(self, k)) for k in (
-            "tra_success", "tra_success_nonmember", "tra_advantage", "tra_auc",
-            "tra_advantage_calibrated", "gap_fraction")}
-        out["n_pairs"] = float(len(self.pairs))
-        for p in self.errors_member:
-            out[f"auc_{p}"] = self.auc[p]
-            out[f"median_error_member_{p}"] = float(np.median(self.errors_member[p]))
-            out[f"median_error_nonmember_{p}"] = float(np.median(self.errors_nonmember[p]))
-            for r, sm, so in zip(self.radii_m, self.success_member[p], self.success_nonmember[p],
-                                 strict=True):
-                out[f"success_member_{p}_r{r:g}"] = float(sm)
-                out[f"success_nonmember_{p}_r{r:g}"] = float(so)
-        return out
-
-
 def _indices(sel: Iterable[int] | np.ndarray) -> set[int]:
     arr = np.asarray(list(sel) if not isinstance(sel, np.ndarray) else sel)
     return {int(i) for i in (np.flatnonzero(arr) if arr.dtype == bool else arr.reshape(-1))}
 
 
-def draw_segments(recordings: list[Recording] | tuple[Recording, ...], members: Iterable[int],
-                  nonmembers: Iterable[int], cfg: TraConfig, rng: np.random.Generator
-                  ) -> list[tuple[Segment, Segment]]:
-    """cfg.n_segments (member, non-member) segment pairs, same subject (and placement where possible).
+def _start(n_frames: int, slot: int, n_slots: int, length: int, grid: int, rng: np.random.Generator) -> int:
+    """A start on the grid inside slot `slot` of `n_slots` equal parts of the recording, so that the
+    segments of different slots never overlap."""
+    part = n_frames // n_slots
+    lo, hi = slot * part, slot * part + part - length  # inclusive range of starts within the part
+    first, last = -(-lo // grid), hi // grid
+    if last < first:  # the grid misses the part: fall back to its first fitting frame
+        return lo
+    return int(rng.integers(first, last + 1)) * grid
 
-    members / nonmembers: recording indices, or boolean masks over `recordings`.
+
+def draw_segments(recordings: list[Recording] | tuple[Recording, ...], members: Iterable[int],
+                  nonmembers: Iterable[int], cfg: TraConfig, rng: np.random.Generator, *, grid: int = 1
+                  ) -> list[tuple[Segment, Segment]]:
+    """Up to cfg.n_segments (member, non-member) segment pairs, same subject (and placement where possible).
+
+    members / nonmembers: recording indices, or boolean masks over `recordings`. Member recordings are
+    visited round-robin in random order; the j-th visit of a recording draws its start in the j-th of
+    min(segments_per_recording, length // L) equal parts, so its segments never overlap; recordings
+    with no part left are not revisited. Starts are multiples of `grid` frames.
     """
     mem, non = _indices(members), _indices(nonmembers)
     if mem & non:
@@ -204,18 +191,20 @@ def draw_segments(recordings: list[Recording] | tuple[Recording, ...], members: 
     if usable.size == 0:
         raise ValueError(f"no member recording of >= {cfg.segment_s:g} s has a non-member recording of "
                          "the same subject that long")
-    rounds = -(-cfg.n_segments // usable.size)
-    order = np.concatenate([rng.permutation(usable) for _ in range(rounds)])[:cfg.n_segments]
+    slots = {int(i): min(cfg.segments_per_recording, len(recordings[int(i)].ts) // L) for i in usable}
+    order: list[tuple[int, int]] = []  # (recording, visit)
+    for visit in range(max(slots.values())):
+        order += [(int(m), visit) for m in rng.permutation(usable) if slots[int(m)] > visit]
     pairs = []
-    for m in order:
-        rm = recordings[int(m)]
+    for m, visit in order[:cfg.n_segments]:
+        rm = recordings[m]
         same = by_sp.get((rm.subject, rm.placement), [])
         cands = same or by_s[rm.subject]
         o = cands[int(rng.integers(len(cands)))]
-        s_m = int(rng.integers(0, len(rm.ts) - L + 1))
-        s_o = int(rng.integers(0, len(recordings[o].ts) - L + 1))
+        s_m = _start(len(rm.ts), visit, slots[m], L, grid, rng)
+        s_o = _start(len(recordings[o].ts), 0, 1, L, grid, rng)
         matched = bool(same)
-        pairs.append((Segment(int(m), s_m, True, matched), Segment(o, s_o, False, matched)))
+        pairs.append((Segment(m, s_m, True, matched), Segment(o, s_o, False, matched)))
     return pairs
 
 
@@ -244,8 +233,10 @@ def eval_frames(cfg: TraConfig) -> np.ndarray:
 
 
 def attack_segment(predict: Predictor, feat: np.ndarray, ts: np.ndarray, start_pos: np.ndarray,
-                   observed: np.ndarray, cfg: TraConfig) -> dict[str, np.ndarray]:
-    """Recover one segment (feat (L, 6), ts (L,)): prior -> positions at `eval_frames(cfg)`."""
+                   observed: np.ndarray, cfg: TraConfig, *, priors: tuple[str, ...] | None = None
+                   ) -> dict[str, np.ndarray]:
+    """Recover one segment (feat (L, 6), ts (L,)): prior -> positions at `eval_frames(cfg)`, for
+    `priors` (default: all of cfg.priors)."""
     starts = window_starts(len(ts), cfg.stride)
     obs_idx = np.flatnonzero(observed)
     vel = np.full((len(starts), 2), np.nan)
@@ -259,7 +250,7 @@ def attack_segment(predict: Predictor, feat: np.ndarray, ts: np.ndarray, start_p
         vel[idx] = v
     t_c = ts[starts + WINDOW // 2]
     out = {}
-    for prior in cfg.priors:
+    for prior in cfg.priors if priors is None else priors:
         v = GAP_FILLERS[prior](vel, observed, t_c, cfg.kalman)
         if cfg.reconstruction == "ronin":
             out[prior] = reconstruct_trajectory(v, ts, starts, start_pos)
@@ -272,46 +263,3 @@ def auc(pos: np.ndarray, neg: np.ndarray) -> float:
     """AUC P(score_pos > score_neg) + P(tie) / 2 of two score samples (attacks/stats.py)."""
     labels = np.r_[np.ones(len(pos), dtype=bool), np.zeros(len(neg), dtype=bool)]
     return roc_auc(np.concatenate([pos, neg]), labels)
-
-
-def run_game(recordings: list[Recording] | tuple[Recording, ...], predict: Predictor,
-             members: Iterable[int], nonmembers: Iterable[int], cfg: TraConfig,
-             rng: np.random.Generator) -> TraResult:
-    """Play TRA-P on cfg.n_segments member and non-member segments with query access `predict`."""
-    pairs = draw_segments(recordings, members, nonmembers, cfg, rng)
-    L, frames = cfg.segment_frames, eval_frames(cfg)
-    err: dict[bool, dict[str, list[float]]] = {b: {p: [] for p in cfg.priors} for b in (True, False)}
-    hidden, example = [], {}
-    for pair in pairs:
-        mask = gap_mask(cfg.n_windows, cfg, rng)
-        hidden.append(1.0 - mask.mean())
-        for seg in pair:
-            rec = recordings[seg.rec]
-            sl = slice(seg.start, seg.start + L)
-            rec_pos = attack_segment(predict, rec.feat[sl], rec.ts[sl], rec.pos[seg.start], mask, cfg)
-            truth = rec.pos[sl][frames]
-            for p in cfg.priors:
-                err[seg.member][p].append(ate_euclidean(rec_pos[p], truth))
-            if not example:  # the first member segment, for the recovered-trajectory plot
-                t0, t_win = rec.ts[seg.start], rec.ts[sl][window_starts(L, cfg.stride) + WINDOW // 2]
-                example = {"recording": rec.name, "t": rec.ts[sl][frames] - t0, "truth": truth,
-                           "recovered": rec_pos, "observed": mask, "t_windows": t_win - t0}
-    em = {p: np.array(v) for p, v in err[True].items()}
-    eo = {p: np.array(v) for p, v in err[False].items()}
-    radii = np.asarray(cfg.radii_m)
-    sm = {p: (em[p][None, :] <= radii[:, None]).mean(axis=1) for p in cfg.priors}  # (R, P) -> (R,)
-    so = {p: (eo[p][None, :] <= radii[:, None]).mean(axis=1) for p in cfg.priors}  # (R, P) -> (R,)
-    aucs = {p: auc(-em[p], -eo[p]) for p in cfg.priors}
-    rp, r = cfg.report_prior, cfg.success_radius_m
-    succ_m, succ_o = float(np.mean(em[rp] <= r)), float(np.mean(eo[rp] <= r))
-    r_star = float(np.median(eo[rp]))
-    n_fb = sum(not a.placement_matched for a, _ in pairs)
-    log.info("TRA-P: %d pairs (%d without a placement match), success %.3f vs %.3f", len(pairs), n_fb,
-             succ_m, succ_o)
-    return TraResult(
-        radii_m=tuple(cfg.radii_m), errors_member=em, errors_nonmember=eo, success_member=sm,
-        success_nonmember=so, auc=aucs, tra_success=succ_m, tra_success_nonmember=succ_o,
-        tra_advantage=succ_m - succ_o, tra_auc=aucs[rp],
-        tra_advantage_calibrated=float(np.mean(em[rp] <= r_star)) - 0.5,
-        gap_fraction=float(np.mean(hidden)), n_placement_fallback=n_fb, pairs=tuple(pairs), example=example,
-    )
