@@ -23,8 +23,9 @@ from pipeline.families import FAMILIES
 from targets.data.sources import mean_speed
 from targets.data.splits import make_splits
 from targets.data.windows import WindowSet
-from targets.evaluate import METRICS, evaluate_utility
+from targets.evaluate import METRICS, evaluate_utility, mean_metrics, per_recording
 from targets.model import count_parameters
+from targets.train import predict
 
 GUARANTEE_FIELDS = ("kind", "epsilon", "delta", "privacy_unit", "accountant", "sampler")
 
@@ -52,8 +53,9 @@ def run_job(cfg: AuditConfig, name: str, eps: float | None, seed: int, windows: 
 def bank_utility(models: list, windows: WindowSet, test: np.ndarray, target: dict[str, float]) -> list[Measure]:
     """Mean and sd of the utility over every model of the bank (same recipe, other training sets): the
     spread a single target's number hides. Model 0's values are the target's, already measured."""
-    # only the model metrics are read, so the naive baseline's speed does not matter here
-    per_model = [target] + [evaluate_utility(m.model, windows, test, train_speed=1.0)["model"] for m in models[1:]]
+    idx = windows.windows_of(test)
+    per_model = [target] + [mean_metrics(per_recording(windows, test, predict(m.model, windows, idx), idx))
+                            for m in models[1:]]  # the model metrics only: no naive baseline per model
     out = [Measure(schema.UTILITY_BANK, "n_models", float(len(per_model)))]
     for m in ("ate", "ate_euclidean", "rte", "vel_rmse"):
         vals = np.array([u[m] for u in per_model], dtype=np.float64)

@@ -92,7 +92,8 @@ def score_setting(x_hat: np.ndarray, y_hat: np.ndarray, x: np.ndarray, y: np.nda
                   max_lag: int = 40) -> dict[str, np.ndarray]:
     """Per-window scores of one setting: x_hat, x (n_b, B, C, T), y_hat, y (n_b, B, 2), window (n_b, B)."""
     n_b, b = window.shape
-    xm, ym = _matched(np.asarray(x_hat, np.float64), np.asarray(y_hat, np.float64), np.asarray(x, np.float64))
+    x_hat, y_hat, x = (np.asarray(a, np.float64) for a in (x_hat, y_hat, x))  # once, not per null shift
+    xm, ym = _matched(x_hat, y_hat, x)
     rec = windows.rec[window]  # (n_b, B)
     flat_x, flat_xm = x.reshape(n_b * b, *x.shape[2:]), xm.reshape(n_b * b, *x.shape[2:])  # (n_b, B, C, T) -> (N, C, T)
     out = _identify(flat_xm, flat_x, rec.ravel(), window.ravel(), ref)
@@ -105,7 +106,7 @@ def score_setting(x_hat: np.ndarray, y_hat: np.ndarray, x: np.ndarray, y: np.nda
     null = {k: np.full((null_shifts, n_b * b), np.nan) for k in ("rs", "success", "identified_rec")}
     for s in range(1, min(null_shifts, n_b - 1) + 1):
         other = (np.arange(n_b) + s) % n_b  # batch i is scored with batch i + s's reconstruction
-        xo, _ = _matched(np.asarray(x_hat, np.float64)[other], np.asarray(y_hat, np.float64)[other], x)
+        xo, _ = _matched(x_hat[other], y_hat[other], x)
         found = _identify(xo.reshape(flat_x.shape), flat_x, rec.ravel(), window.ravel(), ref)
         apart = np.array([np.intersect1d(rec[i], rec[j]).size == 0 for i, j in enumerate(other)])
         ok = np.repeat(apart, b)  # (n_b,) -> (N,): skip batches that share a recording
@@ -126,10 +127,9 @@ def summarize(per_window: dict[str, np.ndarray], *, n_boot: int, rng: np.random.
     for k in ("success", "identified", "identified_rec"):
         lo, hi = cluster_binomial_interval(per_window[k], rec)
         out.update({k: float(np.mean(per_window[k])), f"{k}_lo": lo, f"{k}_hi": hi})
-    for k in ("rs", "rs_distractor", "rs_gyro", "rs_accel", "nrmse", "lag_rs", "label_error", "n_distractors"):
+    for k in ("rs", "rs_distractor", "rs_gyro", "rs_accel", "nrmse", "lag_rs", "label_error"):
         out[k] = float(np.mean(per_window[k]))
     out["n_distractors_min"] = float(np.min(per_window["n_distractors"]))
-    del out["n_distractors"]
     out["rs_lo"], out["rs_hi"] = cluster_mean_interval(per_window["rs"], rec, n_boot=n_boot, rng=rng)
     out["label_error_median"] = float(np.median(per_window["label_error"]))
     out["label_success"] = float(np.mean(per_window["label_error"] <= 0.1))

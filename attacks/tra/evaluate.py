@@ -53,15 +53,17 @@ class TraResult:
     report_prior: str
     success_radius_m: float
 
+    def _success(self, errors: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        radii = np.asarray(self.radii_m)
+        return {p: (e[None, :] <= radii[:, None]).mean(axis=1) for p, e in errors.items()}  # (R, P) -> (R,)
+
     @property
     def success_member(self) -> dict[str, np.ndarray]:
-        return {p: (e[None, :] <= np.asarray(self.radii_m)[:, None]).mean(axis=1)
-                for p, e in self.errors_member.items()}  # (R, P) -> (R,)
+        return self._success(self.errors_member)
 
     @property
     def success_nonmember(self) -> dict[str, np.ndarray]:
-        return {p: (e[None, :] <= np.asarray(self.radii_m)[:, None]).mean(axis=1)
-                for p, e in self.errors_nonmember.items()}  # (R, P) -> (R,)
+        return self._success(self.errors_nonmember)
 
     @property
     def tra_success(self) -> float:
