@@ -40,6 +40,11 @@ STEP_BOUND = (AUDIT_STEP, "eps_lb")
 ONERUN_CLAIM = (AUDIT_ONERUN, "eps_claimed")
 ONERUN_BOUND = (AUDIT_ONERUN, "eps_lb")
 ATE = (UTILITY_BANK, "ate")
+ATE_SD = (UTILITY_BANK, "ate_sd")
+MIA_AUC = (MIA_BEST, "auc")
+MIA_AUC_LO = (MIA_BEST, "auc_lo")
+MIA_AUC_HI = (MIA_BEST, "auc_hi")
+PRIVACY_UNIT = (GUARANTEE, "privacy_unit")
 
 # -- plot arrays of one row (arrays.pt) ----------------------------------------------------------------
 ARRAY_ROC = "roc"  # {(attack, level): (fpr, tpr)}
@@ -52,7 +57,7 @@ KEYS = ("defense", "eps_target")
 SOURCES: dict[str, tuple[str, str]] = {
     "delta": (GUARANTEE, "delta"),
     "guarantee": (GUARANTEE, "kind"),
-    "privacy_unit": (GUARANTEE, "privacy_unit"),
+    "privacy_unit": PRIVACY_UNIT,
     "eps_claimed": (GUARANTEE, "epsilon"),
     "eps_step_claimed": STEP_CLAIM,
     "eps_lb_onerun": ONERUN_BOUND,
@@ -66,9 +71,9 @@ SOURCES: dict[str, tuple[str, str]] = {
     "mia_success": (MIA_BEST, "success"),
     "mia_success_lo": (MIA_BEST, "success_lo"),
     "mia_success_hi": (MIA_BEST, "success_hi"),
-    "mia_auc": (MIA_BEST, "auc"),
-    "mia_auc_lo": (MIA_BEST, "auc_lo"),
-    "mia_auc_hi": (MIA_BEST, "auc_hi"),
+    "mia_auc": MIA_AUC,
+    "mia_auc_lo": MIA_AUC_LO,
+    "mia_auc_hi": MIA_AUC_HI,
     "mia_tpr_1pct": (MIA_BEST, "tpr_1pct"),
     "mia_tpr_1pct_lo": (MIA_BEST, "tpr_1pct_lo"),
     "mia_tpr_1pct_hi": (MIA_BEST, "tpr_1pct_hi"),
@@ -91,7 +96,7 @@ SOURCES: dict[str, tuple[str, str]] = {
     "tra_n": (TRA, "n_pairs"),
     "tra_p": (TRA, "p"),
     "ate": ATE,
-    "ate_sd": (UTILITY_BANK, "ate_sd"),
+    "ate_sd": ATE_SD,
     "ate_euclid": (UTILITY_BANK, "ate_euclidean"),
     "rte": (UTILITY, "rte"),
     "vel_rmse": (UTILITY, "vel_rmse"),

@@ -3,7 +3,7 @@
 `DEFENSES` is the explicit registry; code looks defenses up here and never branches on names.
 `build_defense` is the one place a defense object is made from a name and a settings dict.
 `load_plugins` adds a user's defenses from files (docs/plugins.md); `BUILTIN` keeps the names that
-`--defense all` means.
+`--defense all` means. A key's file is the key with "-" written "_" (`gani-dp` in gani_dp.py).
 """
 from __future__ import annotations
 
@@ -19,11 +19,13 @@ from defenses.adaclip import AdaClip
 from defenses.base import Defense, Guarantee, TrainingPlan
 from defenses.directional import Directional
 from defenses.dpsgd import DpSgd
+from defenses.dpsgd_user import DpSgdUser
 from defenses.gani import Gani
+from defenses.gani_dp import GaniDp
 from defenses.none import NoDefense
 
 DEFENSES: dict[str, type[Defense]] = {
-    cls.name: cls for cls in (NoDefense, DpSgd, AdaClip, Gani, Directional)
+    cls.name: cls for cls in (NoDefense, DpSgd, AdaClip, Gani, Directional, DpSgdUser, GaniDp)
 }
 BUILTIN: tuple[str, ...] = tuple(DEFENSES)
 _PLUGIN_FILES: dict[str, str] = {}  # registered plug-in name -> the resolved file it came from

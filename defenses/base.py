@@ -27,6 +27,7 @@ from core.config import Config, require
 from core.errors import ConfigError
 
 Grads = dict[str, torch.Tensor]
+PRIVACY_UNITS = ("window", "recording", "subject")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -50,8 +51,10 @@ class Guarantee:
 class TrainingPlan(Config):
     """What a defense needs to know about the run to calibrate itself.
 
-    dataset_size: number of training examples (windows); batch_size: expected batch size;
+    dataset_size: number of privacy units in training; batch_size: expected units per step;
     steps: total optimizer steps; eps/delta: the requested target (eps None for `none`).
+    unit: what dataset_size and batch_size count: "window" (every window its own unit, the default),
+    or "recording" / "subject" for a defense that samples whole units (`Defense.unit_sampling`).
     """
 
     dataset_size: int
@@ -59,6 +62,7 @@ class TrainingPlan(Config):
     steps: int
     eps: float | None
     delta: float
+    unit: str = "window"
 
     def validate(self) -> None:
         require(self.dataset_size > 0, self, "dataset_size", self.dataset_size, "must be > 0")
@@ -69,10 +73,38 @@ class TrainingPlan(Config):
         require(self.steps > 0, self, "steps", self.steps, "must be > 0")
         require(self.eps is None or self.eps > 0, self, "eps", self.eps, "must be > 0")
         require(0 < self.delta < 1, self, "delta", self.delta, "must be in (0, 1)")
+        require(self.unit in PRIVACY_UNITS, self, "unit", self.unit, f"one of {PRIVACY_UNITS}")
 
     @property
     def sample_rate(self) -> float:
         return self.batch_size / self.dataset_size
+
+    def to_dict(self) -> dict[str, Any]:
+        # A window plan serialises as it did before `unit` existed, so cached models keep their keys.
+        out = super().to_dict()
+        if out["unit"] == "window":
+            del out["unit"]
+        return out
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class UnitSampling(Config):
+    """How a unit-level defense wants batches drawn (docs/defenses.md section 3.7).
+
+    unit: "recording" or "subject"; each step includes every unit independently with probability
+    units_per_step / (number of units), and a sampled unit contributes the mean of the per-sample
+    gradients of at most windows_per_unit of its windows, drawn without replacement in that step.
+    """
+
+    unit: str
+    units_per_step: int
+    windows_per_unit: int
+
+    def validate(self) -> None:
+        ok = self.unit in PRIVACY_UNITS and self.unit != "window"
+        require(ok, self, "unit", self.unit, f"one of {PRIVACY_UNITS[1:]}")
+        require(self.units_per_step >= 1, self, "units_per_step", self.units_per_step, "must be >= 1")
+        require(self.windows_per_unit >= 1, self, "windows_per_unit", self.windows_per_unit, "must be >= 1")
 
 
 class Defense(abc.ABC):
@@ -83,6 +115,7 @@ class Defense(abc.ABC):
     per_sample: ClassVar[bool] = False  # needs per-sample gradients (forbids BatchNorm)
     sampler: ClassVar[str] = "shuffle"  # "poisson" or "shuffle": how training draws batches
     takes_eps: ClassVar[bool] = True  # calibrated to a target epsilon (False: one row, no eps)
+    costly_draws: ClassVar[bool] = False  # release_samples decomposes a matrix per draw (audit caps trials)
 
     def __init__(self, config: Config, plan: TrainingPlan) -> None:
         if not isinstance(config, self.config_cls):
@@ -125,6 +158,12 @@ class Defense(abc.ABC):
         """The rank k when the release lies in a rank-k subspace per tensor; None otherwise."""
         return None
 
+    def unit_sampling(self) -> UnitSampling | None:
+        """None: the training loop samples windows (`sampler`). A unit-level defense returns how it
+        samples recordings or subjects; the loop then re-plans it in those units (`plan.unit`) and
+        hands `release` one per-sample row per sampled unit (the mean over its drawn windows)."""
+        return None
+
     # -- what the step audit asks (docs/audits.md section 3) ---------------------------------------
     def canary_gradient(self, param: str, index: int, norm: float, like: Grads) -> Grads:
         """One example's gradient {name: (1, *shape)} whose contribution to the release is `norm` times
@@ -134,7 +173,7 @@ class Defense(abc.ABC):
         the Dirac itself; a defense that transforms gradients before bounding them (AdaCliP's
         (g - m) / b) returns the example whose *transformed* gradient is that Dirac.
         """
-        out = {k: torch.zeros_like(g[:1]) for k, g in like.items()}  # (1, *shape) each
+        out = {k: g.new_zeros((1, *g.shape[1:])) for k, g in like.items()}  # (1, *shape) each, also when B = 0
         out[param].view(-1)[index] = norm
         return out
 

@@ -27,16 +27,7 @@ import torch
 from core.config import Config, require
 from defenses.accounting import require_accounting
 from defenses.base import Grads, gaussian_draws
-from defenses.gaussian import (
-    SAMPLERS,
-    PoissonGaussianDefense,
-    add_noise,
-    clip_factors,
-    flat_per_sample,
-    per_sample_batch,
-    per_sample_norms,
-    weighted_sum,
-)
+from defenses.gaussian import SAMPLERS, PoissonGaussianDefense, clipped_release, clipped_sum_at
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -66,18 +57,12 @@ class DpSgd(PoissonGaussianDefense):
 
     def release(self, grads: Grads, *, generator: torch.Generator) -> Grads:
         clip = self.config.max_grad_norm
-        batch = per_sample_batch(grads, self.name)
-        factors = clip_factors(per_sample_norms(grads, batch), clip)  # (B,)
-        noised = add_noise(weighted_sum(grads, factors), self.sigma * clip, generator)
-        return {name: s / self.plan.batch_size for name, s in noised.items()}
+        return clipped_release(grads, clip, self.sigma, self.plan.batch_size, self.name, generator)
 
     def release_samples(self, grads: Grads, param: str, index: int, n: int, *,
                         generator: torch.Generator) -> np.ndarray:
         """Closed form: (sum_i f_i g_i[index] + sigma C z) / B_exp, the clipped sum computed once."""
         clip = self.config.max_grad_norm
-        batch = per_sample_batch(grads, self.name)
-        factors = clip_factors(per_sample_norms(grads, batch), clip)  # (B,)
-        column = flat_per_sample(grads[param], batch)[:, index]  # (B, d_p) -> (B,)
-        total = float((factors.to(column.dtype) * column).sum())
+        total = clipped_sum_at(grads, clip, param, index, self.name)
         b_exp = self.plan.batch_size
         return gaussian_draws(total / b_exp, self.sigma * clip / b_exp, n, generator)

@@ -58,6 +58,23 @@ def add_noise(sums: Grads, std: float, generator: torch.Generator) -> Grads:
     return out
 
 
+def clipped_release(grads: Grads, clip: float, sigma: float, b_exp: int, who: str,
+                    generator: torch.Generator) -> Grads:
+    """DP-SGD's release: (sum_i min(1, C / ||g_i||) g_i + N(0, sigma^2 C^2 I)) / B_exp per tensor."""
+    batch = per_sample_batch(grads, who)
+    factors = clip_factors(per_sample_norms(grads, batch), clip)  # (B,)
+    noised = add_noise(weighted_sum(grads, factors), sigma * clip, generator)
+    return {name: s / b_exp for name, s in noised.items()}
+
+
+def clipped_sum_at(grads: Grads, clip: float, param: str, index: int, who: str) -> float:
+    """The clipped sum's component at flat `index` of `param` (the data part of one coordinate)."""
+    batch = per_sample_batch(grads, who)
+    factors = clip_factors(per_sample_norms(grads, batch), clip)  # (B,)
+    column = flat_per_sample(grads[param], batch)[:, index]  # (B, d_p) -> (B,)
+    return float((factors.to(column.dtype) * column).sum())
+
+
 class PoissonGaussianDefense(Defense):
     """Shared calibration and guarantee of the per-sample-clipped Gaussian defenses (dpsgd, adaclip)."""
 
@@ -67,11 +84,16 @@ class PoissonGaussianDefense(Defense):
     def __init__(self, config: Config, plan: TrainingPlan) -> None:
         super().__init__(config, plan)
         cfg = self.config
-        self.sampler = cfg.sampler  # instance attribute: the training loop reads defense.sampler
+        self.sampler = self.sampler_of(cfg)  # instance attribute: the training loop reads defense.sampler
         self.sigma, self.eps_accounted = calibrate(
             who=type(cfg).__name__, eps=plan.eps, delta=plan.delta, sample_rate=plan.sample_rate,
             steps=plan.steps, accountant=cfg.accountant, override=cfg.noise_multiplier,
         )
+
+    @staticmethod
+    def sampler_of(cfg: Config) -> str:
+        """The sampler the config asks for (a subclass without the option fixes it)."""
+        return cfg.sampler
 
     def guarantee(self) -> Guarantee:
         cfg = self.config
@@ -87,7 +109,7 @@ class PoissonGaussianDefense(Defense):
                 f"by {self.sampler!r} (fixed size); no tight analysis covers that"
             )
         return Guarantee(
-            kind=kind, epsilon=self.eps_accounted, delta=self.plan.delta, privacy_unit="window",
+            kind=kind, epsilon=self.eps_accounted, delta=self.plan.delta, privacy_unit=self.plan.unit,
             accountant=cfg.accountant, sampler=self.sampler, note="; ".join(notes),
         )
 

@@ -101,6 +101,9 @@ def run_defense(cfg: AuditConfig, name: str, eps: float | None, seed: int, windo
             Measure(schema.RUN, "n_train_windows", len(train_idx)),
             Measure(schema.RUN, "n_test_recordings", len(splits.test)),
             Measure(schema.RUN, "steps", target.plan.steps),
+            Measure(schema.RUN, "plan_unit", target.plan.unit),  # what the next two count
+            Measure(schema.RUN, "plan_units", target.plan.dataset_size),
+            Measure(schema.RUN, "plan_units_per_step", target.plan.batch_size),
             Measure(schema.RUN, "final_train_loss", target.history[-1]["train_loss"]),
             Measure(schema.RUN, "final_val_loss", target.history[-1]["val_loss"]),
             Measure(schema.RUN, "models_from_cache", float(sum(m.from_cache for m in models))),

@@ -1,6 +1,7 @@
 """PNG plots of a run (README, "Every run writes one folder"), drawn from numbers the attacks already computed.
 
-`write_plots(rows, arrays, out_dir)`: ROC curves per defense (log-log), ATE versus eps, claimed versus
+`write_plots(rows, arrays, out_dir)`: ROC curves per defense (log-log), ATE and the headline MIA AUC
+versus eps (window-level defenses solid, recording- or subject-level ones dashed), claimed versus
 audited eps, a sample held-out trajectory (truth versus prediction), a reconstructed window against
 its truth, a recovered trajectory segment with its gaps.
 `arrays[(defense, eps)]` holds the curves and examples of one row; `rows` are the results rows.
@@ -27,8 +28,13 @@ from core.schema import (  # noqa: E402
     ARRAY_TRA,
     ARRAY_TRAJECTORY,
     ATE,
+    ATE_SD,
+    MIA_AUC,
+    MIA_AUC_HI,
+    MIA_AUC_LO,
     ONERUN_BOUND,
     ONERUN_CLAIM,
+    PRIVACY_UNIT,
     STEP_BOUND,
     STEP_CLAIM,
 )
@@ -111,31 +117,101 @@ def trajectory_plot(label: str, example: dict[str, Any], path: Path) -> None:
 
 
 def _values(rows: list[Row], source: tuple[str, str]) -> dict[tuple[str, Any], float]:
+    return {k: float(np.mean(v)) for k, v in _per_seed(rows, source).items()}
+
+
+def _per_seed(rows: list[Row], source: tuple[str, str]) -> dict[tuple[str, Any], list[float]]:
+    """(defense, eps) -> the value of every seed, in seed order."""
     component, metric = source
-    out: dict[tuple[str, Any], list[float]] = defaultdict(list)
+    out: dict[tuple[str, Any], list[tuple[int, float]]] = defaultdict(list)
     for r in rows:
         if r.component == component and r.metric == metric and isinstance(r.value, int | float):
-            out[(r.defense, r.eps_target)].append(float(r.value))
-    return {k: float(np.mean(v)) for k, v in out.items()}
+            out[(r.defense, r.eps_target)].append((r.seed, float(r.value)))
+    return {k: [v for _, v in sorted(vals)] for k, vals in out.items()}
+
+
+def _units(rows: list[Row]) -> dict[str, str]:
+    """defense -> its privacy unit ("window", "recording", ...), as its guarantee states it."""
+    component, metric = PRIVACY_UNIT
+    return {r.defense: str(r.value) for r in rows if r.component == component and r.metric == metric}
+
+
+def _style(unit: str) -> dict[str, Any]:
+    """Window-level defenses solid with circles; unit-level ones dashed with squares."""
+    return {"ls": "-", "marker": "o"} if unit in ("window", "none") else {"ls": "--", "marker": "s"}
+
+
+def _curves(values: dict[tuple[str, Any], list[float]]) -> dict[str, list[tuple[float, list[float]]]]:
+    out: dict[str, list[tuple[float, list[float]]]] = defaultdict(list)
+    for (d, e), v in values.items():
+        if e is not None:
+            out[d].append((float(e), v))
+    return {d: sorted(pts) for d, pts in out.items()}
+
+
+def ate_series(rows: list[Row]) -> tuple[dict[str, dict[str, Any]], str]:
+    """Per defense with an eps: its unit, eps values, mean ATE over seeds and the error bar (sd over
+    seeds; the bank models' sd when a point has one seed); and what the bars are."""
+    ate, bank_sd, units = _per_seed(rows, ATE), _per_seed(rows, ATE_SD), _units(rows)
+    seeds = max((len(v) for v in ate.values()), default=1)
+    out = {}
+    for d, pts in sorted(_curves(ate).items()):
+        out[d] = {"unit": units.get(d, "window"), "eps": [e for e, _ in pts],
+                  "mean": [float(np.mean(v)) for _, v in pts],
+                  "bar": [float(np.std(v, ddof=1)) if len(v) > 1 else float(np.mean(bank_sd.get((d, e), [np.nan])))
+                          for e, v in pts]}
+    return out, (f"sd over {seeds} seeds" if seeds > 1 else "sd over the bank's models (one seed)")
+
+
+def ate_eps_plot(rows: list[Row], path: Path) -> None:
+    series, bars_are = ate_series(rows)
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for d, c in series.items():
+        ax.errorbar(c["eps"], c["mean"], yerr=c["bar"], capsize=3, label=f"{d} ({c['unit']})", **_style(c["unit"]))
+    for (d, e), v in _per_seed(rows, ATE).items():
+        if e is None:
+            ax.axhline(float(np.mean(v)), color="k", ls=":", label=f"{d} (no privacy)")
+    ax.set(xscale="log", yscale="log", xlabel="target eps", ylabel="ATE (m)",
+           title=f"utility versus privacy (bars: {bars_are})")
+    ax.legend(fontsize=7)
+    _save(fig, path)
+
+
+def mia_eps_plot(rows: list[Row], path: Path) -> None:
+    """The headline MIA AUC per (defense, eps) with its 95% interval, one point per seed (seeds side
+    by side); 0.5 is chance."""
+    auc, lo, hi = _per_seed(rows, MIA_AUC), _per_seed(rows, MIA_AUC_LO), _per_seed(rows, MIA_AUC_HI)
+    units = _units(rows)
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for d, pts in sorted(_curves(auc).items()):
+        unit = units.get(d, "window")
+        n = max(len(v) for _, v in pts)
+        for s in range(n):
+            shift = 1.0 + 0.03 * (s - (n - 1) / 2)  # seeds side by side on the log axis
+            xs, ys, err = [], [], [[], []]
+            for e, v in pts:
+                if s < len(v):
+                    xs.append(e * shift)
+                    ys.append(v[s])
+                    err[0].append(max(v[s] - lo.get((d, e), [np.nan] * n)[s], 0.0))
+                    err[1].append(max(hi.get((d, e), [np.nan] * n)[s] - v[s], 0.0))
+            ax.errorbar(xs, ys, yerr=err, capsize=3, label=f"{d} ({unit})" if s == 0 else None,
+                        color=f"C{sorted(_curves(auc)).index(d)}", **_style(unit))
+    for (d, e), v in auc.items():
+        if e is None:
+            ax.axhline(float(np.mean(v)), color="k", ls=":", label=f"{d} (no privacy)")
+    ax.axhline(0.5, color="grey", lw=0.8, label="chance")
+    ax.set(xscale="log", xlabel="target eps", ylabel="headline MIA AUC",
+           title="membership inference versus privacy (95% intervals)")
+    ax.legend(fontsize=7)
+    _save(fig, path)
 
 
 def eps_plots(rows: list[Row], out_dir: Path) -> None:
-    ate = _values(rows, ATE)
-    by_defense: dict[str, list[tuple[float, float]]] = defaultdict(list)
-    for (d, e), v in ate.items():
-        if e is not None:
-            by_defense[d].append((e, v))
-    if any(len(v) > 1 for v in by_defense.values()):
-        fig, ax = plt.subplots(figsize=(6, 4))
-        for d, pts in sorted(by_defense.items()):
-            pts.sort()
-            ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=d)
-        for (d, e), v in ate.items():
-            if e is None:
-                ax.axhline(v, color="k", ls=":", label=f"{d} (no privacy)")
-        ax.set(xscale="log", xlabel="target eps", ylabel="ATE (m)", title="utility versus privacy")
-        ax.legend(fontsize=8)
-        _save(fig, out_dir / "ate_vs_eps.png")
+    if any(len(v) > 1 for v in _curves(_per_seed(rows, ATE)).values()):
+        ate_eps_plot(rows, out_dir / "ate_vs_eps.png")
+    if any(len(v) > 1 for v in _curves(_per_seed(rows, MIA_AUC)).values()):
+        mia_eps_plot(rows, out_dir / "mia_auc_vs_eps.png")
     claimed = _values(rows, STEP_CLAIM)
     audited = _values(rows, STEP_BOUND)
     onerun = _values(rows, ONERUN_BOUND)

@@ -49,3 +49,16 @@ def per_sample_gradients(model: nn.Module, x: torch.Tensor, y: torch.Tensor,
     in_u = None if drop_u is None else 0
     grads, losses = vmap(grad(loss_one, has_aux=True), in_dims=(None, 0, 0, in_u))(params, x, y, drop_u)
     return losses.detach(), grads
+
+
+def group_means(grads: Grads, groups: torch.Tensor, n_groups: int) -> Grads:
+    """Mean of the per-sample rows of each group: {name: (B, *shape)}, groups (B,) in
+    0..n_groups-1 -> {name: (n_groups, *shape)}. Every group must have a row."""
+    counts = torch.bincount(groups, minlength=n_groups)  # (n_groups,)
+    if len(counts) != n_groups or bool((counts == 0).any()):
+        raise ValueError(f"every one of {n_groups} groups needs a row, got counts {counts.tolist()}")
+    out = {}
+    for name, g in grads.items():
+        sums = g.new_zeros((n_groups, *g.shape[1:])).index_add_(0, groups, g)  # (B, *s) -> (n_groups, *s)
+        out[name] = sums / counts.to(g.dtype).reshape(-1, *([1] * (g.dim() - 1)))  # (n_groups,) -> (n_groups, 1..)
+    return out

@@ -26,10 +26,10 @@ from core.config import Config, require
 from core.errors import TrainingDiverged
 from core.seeds import torch_gen
 from defenses import plugin_digest
-from defenses.base import Defense, TrainingPlan
+from defenses.base import Defense, TrainingPlan, UnitSampling
 from targets.augment import AugmentConfig, augment, horizontal_transform, yaw_rotation
 from targets.data.windows import WindowSet
-from targets.grads import batch_gradient, per_example_loss, per_sample_gradients
+from targets.grads import batch_gradient, group_means, per_example_loss, per_sample_gradients
 from targets.model import ConvXformer, ModelConfig, build_model
 
 log = logging.getLogger(__name__)
@@ -97,6 +97,40 @@ def make_plan(cfg: TrainConfig, *, n_train: int, eps: float | None, delta: float
                         eps=eps, delta=delta)
 
 
+def make_unit_plan(cfg: TrainConfig, sampling: UnitSampling, *, n_train: int, n_units: int, eps: float | None,
+                   delta: float) -> TrainingPlan:
+    """The plan of a unit-level defense: counted in units, with the window plan's number of steps
+    (every defense takes the same number of optimizer steps)."""
+    steps = make_plan(cfg, n_train=n_train, eps=eps, delta=delta).steps
+    return TrainingPlan(dataset_size=n_units, batch_size=min(sampling.units_per_step, n_units), steps=steps,
+                        eps=eps, delta=delta, unit=sampling.unit)
+
+
+def unit_ids(windows: WindowSet, idx: np.ndarray, unit: str) -> np.ndarray:
+    """Dense unit ids 0..U-1 of windows `idx` (U: units among them), by recording or by subject."""
+    if unit == "recording":
+        keys = windows.rec[idx]
+    else:
+        keys = np.array([windows.recordings[r].subject for r in windows.rec[idx]])
+    return np.unique(keys, return_inverse=True)[1].reshape(-1)
+
+
+def draw_unit_windows(members: list[np.ndarray], units: np.ndarray, per_unit: int,
+                      generator: torch.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(positions, group) for the sampled `units`: at most `per_unit` of each unit's member
+    positions, without replacement, and the row's group 0..len(units)-1."""
+    pos, group = [], []
+    for j, u in enumerate(units):
+        own = members[u]
+        if len(own) > per_unit:
+            own = own[torch.randperm(len(own), generator=generator)[:per_unit].numpy()]
+        pos.append(own)
+        group.append(np.full(len(own), j, dtype=np.int64))
+    if not pos:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    return np.concatenate(pos), np.concatenate(group)
+
+
 def predict(model: ConvXformer, windows: WindowSet, idx: np.ndarray, *, batch: int = 1024) -> np.ndarray:
     """Model velocities (len(idx), 2) in eval mode."""
     return rotated_predict(model, windows, idx, 0.0, batch=batch)[0]
@@ -137,9 +171,12 @@ def mean_loss(model: ConvXformer, windows: WindowSet, idx: np.ndarray, *, batch:
 
 def train_step(model: ConvXformer, defense: Defense, opt: torch.optim.Optimizer, x: torch.Tensor,
                y: torch.Tensor, drop_u: torch.Tensor, *, generator: torch.Generator,
-               probe: StepProbe | None = None, picked_extra: np.ndarray | None = None) -> torch.Tensor:
+               probe: StepProbe | None = None, picked_extra: np.ndarray | None = None,
+               groups: np.ndarray | None = None) -> torch.Tensor:
     """One optimizer step on the gradient the defense releases; returns the batch's mean loss.
 
+    groups: for a unit-level defense, each window's sampled unit (0..U_b-1); the per-sample rows
+    are averaged per unit, so the defense receives one row per unit.
     With a probe, the picked extra examples' gradients join the batch: as more per-sample rows, or
     with their share of the batch mean (B real and k extra examples: (B mean + sum extra) / (B + k)).
     A non-finite loss is returned without stepping, so the caller can stop with a clear message.
@@ -147,6 +184,8 @@ def train_step(model: ConvXformer, defense: Defense, opt: torch.optim.Optimizer,
     if defense.per_sample:
         losses, grads = per_sample_gradients(model, x, y, drop_u)
         loss = losses.mean() if len(losses) else torch.zeros(())
+        if groups is not None and len(groups):
+            grads = group_means(grads, torch.from_numpy(groups), int(groups.max()) + 1)  # (B, *s) -> (U_b, *s)
     else:
         loss, grads = batch_gradient(model, x, y, drop_u)
     if not torch.isfinite(loss):
@@ -181,6 +220,14 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
     n_extra = probe.n_examples if probe is not None else 0
     plan = make_plan(train_cfg, n_train=len(train_idx) + n_extra, eps=eps, delta=delta)
     defense = defense_factory(plan)
+    sampling = defense.unit_sampling()
+    if sampling is not None:  # re-plan in units; each extra example is a unit of its own
+        units = unit_ids(windows, train_idx, sampling.unit)  # (n,) in 0..U-1
+        n_real_units = int(units.max()) + 1 if len(units) else 0
+        plan = make_unit_plan(train_cfg, sampling, n_train=len(train_idx) + n_extra,
+                              n_units=n_real_units + n_extra, eps=eps, delta=delta)
+        defense = defense_factory(plan)
+        members = [np.flatnonzero(units == u) for u in range(n_real_units)]
     model = build_model(model_cfg, generator=torch_gen(seed, "init"))
     defense.check_model(model)
     key = content_key({
@@ -216,16 +263,23 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
         perm = torch.randperm(total_n, generator=gen).numpy()
         total, count = 0.0, 0
         for step in range(steps_per_epoch):
-            if defense.sampler == "poisson":
+            groups = None
+            if sampling is not None:  # Poisson over units, then at most m windows of each
+                chosen = np.flatnonzero((torch.rand(plan.dataset_size, generator=gen) < plan.sample_rate).numpy())
+                pos, groups = draw_unit_windows(members, chosen[chosen < n_real_units], sampling.windows_per_unit,
+                                                gen)
+                picked, extra = train_idx[pos], chosen[chosen >= n_real_units] - n_real_units
+            elif defense.sampler == "poisson":
                 chosen = np.flatnonzero((torch.rand(total_n, generator=gen) < plan.sample_rate).numpy())
             else:
                 chosen = perm[step * plan.batch_size:(step + 1) * plan.batch_size]
-            picked, extra = train_idx[chosen[chosen < n]], chosen[chosen >= n] - n
+            if sampling is None:
+                picked, extra = train_idx[chosen[chosen < n]], chosen[chosen >= n] - n
             x, y = windows.batch(picked)
             x, y = augment(x, y, train_cfg.augment, generator=gen)
             drop_u = torch.rand(len(picked), model.n_drop, generator=gen)
             loss = train_step(model, defense, opt, x, y, drop_u, generator=noise_gen, probe=probe,
-                              picked_extra=extra if n_extra else None)
+                              picked_extra=extra if n_extra else None, groups=groups)
             if not torch.isfinite(loss):
                 raise TrainingDiverged(
                     f"training loss became {float(loss)} at epoch {epoch + 1}, step {step + 1} "

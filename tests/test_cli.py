@@ -12,7 +12,9 @@ from formats import walking_motion, write_ronin_dataset, write_ronin_motion
 import run_audit
 from attacks.audit.bounds import VERDICTS
 from core.schema import COLUMNS
-from defenses import DEFENSES
+from defenses import DEFENSES, TrainingPlan
+
+PLAN = TrainingPlan(dataset_size=100, batch_size=10, steps=10, eps=1.0, delta=1e-5)
 
 
 def run(tmp_path: Path, *args: str) -> tuple[int, Path]:
@@ -139,15 +141,21 @@ def _without_wall(text: str) -> list[dict]:
 
 @pytest.mark.parametrize("defense", sorted(set(DEFENSES) - {"none"}))
 def test_every_defense_runs_on_smoke(tmp_path: Path, defense: str) -> None:
-    code, out = run(tmp_path, "--defense", defense, "--eps", "1.0")
+    # MIA and both audits; GIA and TRA run for every defense in the smoke gate of .ci/run
+    code, out = run(tmp_path, "--defense", defense, "--eps", "1.0", "--attacks", "mia,audit")
     assert code == 0
     with open(out / "table.csv") as fh:
         (row,) = list(csv.DictReader(fh))
     assert row["defense"] == defense and float(row["eps_target"]) == 1.0
     assert row["guarantee"] in {"(eps,delta)-DP", "claimed (unproven)"}
+    unit = DEFENSES[defense](DEFENSES[defense].config_cls(), PLAN).unit_sampling()
+    assert row["privacy_unit"] == ("window" if unit is None else unit.unit)
+    assert 0.0 <= float(row["mia_auc_lo"]) <= float(row["mia_auc"]) <= float(row["mia_auc_hi"]) <= 1.0
     assert float(row["eps_claimed"]) <= 1.0 + 1e-9 and float(row["delta"]) == 1e-5
     assert np.isfinite(float(row["ate"]))
     assert row["verdict_step"] in VERDICTS and row["verdict_onerun"] in VERDICTS
-    assert row["verdict_step"] == ("not refuted" if row["guarantee"] == "(eps,delta)-DP" else "violated")
+    # a proven claim is never violated (dpsgd-user's tiny per-step claim leaves a bound of 0: inconclusive)
+    proven = {"not refuted", "inconclusive"}
+    assert row["verdict_step"] in (proven if row["guarantee"] == "(eps,delta)-DP" else {"violated"})
     assert float(row["eps_lb_step_max"]) > float(row["eps_step_claimed"]) > 0
     assert float(row["eps_lb_step"]) >= 0 and float(row["eps_lb_onerun"]) >= 0

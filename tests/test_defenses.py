@@ -40,7 +40,7 @@ def build(name: str, **cfg: object):
 def test_registry_key_is_the_name_and_file(name: str) -> None:
     cls = DEFENSES[name]
     assert cls.name == name
-    assert cls.__module__ == f"defenses.{name}"
+    assert cls.__module__ == "defenses." + name.replace("-", "_")  # a key's file: "-" written "_"
     assert cls.sampler in ("poisson", "shuffle")
     g = build(name).guarantee()
     assert g.kind in ("(eps,delta)-DP", "claimed (unproven)", "none")

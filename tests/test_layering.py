@@ -98,8 +98,8 @@ def test_a_plugin_imports_no_peer_plugin(package: str) -> None:
     folder = ROOT.joinpath(*package.split("."))
     keys = PLUGINS[package]
     for key in sorted(keys):
-        f = folder / f"{key}.py"
+        f = folder / f"{key.replace('-', '_')}.py"  # a key's file: "-" written "_"
         assert f.exists(), f"registry key {key!r} of {package} has no module {f.relative_to(ROOT)}"
-        peers = {f"{package}.{k}" for k in keys if k != key}
+        peers = {f"{package}.{k.replace('-', '_')}" for k in keys if k != key}
         bad = {m for m in imported_modules(f) if any(m == p or m.startswith(p + ".") for p in peers)}
         assert not bad, f"{f.relative_to(ROOT)} imports peer plug-in(s) {sorted(bad)}"

@@ -197,3 +197,41 @@ def test_the_gate_fails_when_gia_or_tra_attempts_fall_but_not_when_they_grow() -
     assert any("gia_n" in f and "below the baseline" in f and "fewer attacked windows" in f for f in failures)
     assert any("tra_advantage_hi" in f and "attack stronger" in f for f in failures)
     assert not any("tra_n" in f for f in failures)
+
+
+def _grid_rows() -> list[Row]:
+    """Two defenses (one window-level, one recording-level) at three eps with two seeds, and `none`."""
+    def row(d, e, seed, component, metric, value):
+        return Row(defense=d, eps_target=e, seed=seed, component=component, metric=metric, value=value)
+
+    rows = []
+    for d, unit in (("dpsgd", "window"), ("dpsgd-user", "recording")):
+        for e in (0.5, 1.0, 4.0):
+            for seed in (0, 1):
+                ate = 10.0 / e + seed + (5.0 if unit == "recording" else 0.0)
+                rows += [row(d, e, seed, "utility.bank", "ate", ate), row(d, e, seed, "utility.bank", "ate_sd", 0.3),
+                         row(d, e, seed, "guarantee", "privacy_unit", unit),
+                         row(d, e, seed, "mia.best", "auc", 0.5 + 0.01 * e),
+                         row(d, e, seed, "mia.best", "auc_lo", 0.45), row(d, e, seed, "mia.best", "auc_hi", 0.6)]
+    rows += [row("none", None, 0, "utility.bank", "ate", 3.0), row("none", None, 0, "mia.best", "auc", 0.7)]
+    return rows
+
+
+def test_ate_series_has_seed_sd_bars_and_marks_the_unit() -> None:
+    from reports.plots import ate_series
+    series, bars = ate_series(_grid_rows())
+    assert bars == "sd over 2 seeds" and set(series) == {"dpsgd", "dpsgd-user"}
+    user = series["dpsgd-user"]
+    assert user["unit"] == "recording" and user["eps"] == [0.5, 1.0, 4.0]
+    assert user["mean"] == pytest.approx([25.5, 15.5, 8.0]) and user["bar"] == pytest.approx([np.sqrt(0.5)] * 3)
+    one_seed = [r for r in _grid_rows() if r.seed == 0]
+    series, bars = ate_series(one_seed)  # one seed: the bank models' spread
+    assert bars.startswith("sd over the bank") and series["dpsgd"]["bar"] == [0.3, 0.3, 0.3]
+
+
+def test_an_eps_grid_writes_both_eps_plots(tmp_path: Path) -> None:
+    from reports.plots import write_plots
+    written = {p.name for p in write_plots(_grid_rows(), {}, tmp_path)}
+    assert {"ate_vs_eps.png", "mia_auc_vs_eps.png"} <= written
+    single = [r for r in _grid_rows() if r.eps_target in (None, 1.0)]
+    assert not {"ate_vs_eps.png", "mia_auc_vs_eps.png"} & {p.name for p in write_plots(single, {}, tmp_path / "one")}

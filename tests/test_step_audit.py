@@ -264,3 +264,12 @@ def test_state_warmed_up_then_restored_per_draw():
     np.testing.assert_array_equal(np.abs(res.scores), 4.0)  # 3 warm-up steps, then every draw is step 4
     assert d.n == 0 and res.eps_lb == 0.0 and res.verdict == "n/a"  # a constant release leaks nothing
     assert math.isfinite(res.threshold) or res.threshold == math.inf
+
+
+def test_a_costly_closed_form_is_capped_and_gani_dp_is_not_refuted():
+    d = make("gani-dp", rank=4)
+    assert d.costly_draws and not make("dpsgd").costly_draws
+    cfg = StepAuditConfig(n_trials=10**6, pilot_trials=10**5, costly_trials=4000, costly_pilot=1000)
+    res = audit_step(d, pool(), config=cfg, generator=gen(0))
+    assert res.fast and res.n_trials == 4000 and res.n_pilot == 1000
+    assert res.verdict != "violated" and res.eps_lb <= res.eps_claimed  # post-processing of DP-SGD

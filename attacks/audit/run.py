@@ -31,8 +31,8 @@ from core.config import Config, require
 from core.results import Measure
 from core.seeds import derive, np_rng, torch_gen
 from targets.data.windows import WindowSet
-from targets.grads import per_example_loss, per_sample_gradients
-from targets.train import TrainedModel, predict, train_model
+from targets.grads import group_means, per_example_loss, per_sample_gradients
+from targets.train import TrainedModel, draw_unit_windows, predict, train_model, unit_ids
 
 ONE_RUN_KINDS = ("whitebox", "blackbox")
 
@@ -65,21 +65,44 @@ def step_audit(target: TrainedModel, recipe: Recipe, windows: WindowSet, train_i
                cfg: AuditRunConfig) -> dict[str, float | str | None]:
     """Step-level eps_LB of the recipe's defense in the trained target's final state, at its final
     weights, on per-sample gradients of its own training windows."""
-    rng = np_rng(recipe.seed, "audit", "step", "pool")
-    idx = rng.choice(train_idx, size=min(cfg.pool, len(train_idx)), replace=False)
-    x, y = windows.batch(np.sort(idx))
     target.model.eval()
-    _, pool = per_sample_gradients(target.model, x, y, None)
+    pool = gradient_pool(target, windows, train_idx, cfg.pool, seed=recipe.seed)
     defense = recipe.build_defense(target.plan)
     defense.load_state_dict(target.defense.state_dict())  # the target's own thresholds / estimates
+    n_pool = next(iter(pool.values())).shape[0]
     step = dataclasses.replace(cfg.step, batch_size=min(cfg.step.batch_size or target.plan.batch_size,
-                                                        len(idx) // 2))
+                                                        n_pool // 2))
     res = audit_step(defense, pool, config=step, generator=torch_gen(recipe.seed, "audit", "step"))
     return {"eps_lb": res.eps_lb, "eps_lb_gdp": res.eps_lb_gdp, "mu_lb": res.mu_lb,
             "eps_claimed": res.eps_claimed, "verdict": res.verdict, "max_certifiable": res.max_certifiable,
             "fp": res.fp, "n_neg": res.n_neg, "fn": res.fn, "n_pos": res.n_pos, "n_trials": res.n_trials,
             "n_pilot": res.n_pilot, "fast": float(res.fast), "canary_norm": res.canary_norm,
             "statistic": res.statistic}
+
+
+def gradient_pool(target: TrainedModel, windows: WindowSet, train_idx: np.ndarray, size: int, *,
+                  seed: int) -> dict[str, torch.Tensor]:
+    """Per-sample gradients {name: (P, *shape)} of up to `size` training windows at the target's
+    weights; for a defense planned in units, one row per unit instead (the mean over at most
+    windows_per_unit of its windows, as in training), so the canary is a whole unit's contribution."""
+    rng = np_rng(seed, "audit", "step", "pool")
+    sampling = target.defense.unit_sampling()
+    if sampling is None or target.plan.unit == "window":
+        idx = np.sort(rng.choice(train_idx, size=min(size, len(train_idx)), replace=False))
+        groups = None
+    else:
+        units = unit_ids(windows, train_idx, sampling.unit)  # (n,) in 0..U-1
+        n_units = int(units.max()) + 1
+        chosen = np.sort(rng.choice(n_units, size=min(size, n_units), replace=False))
+        members = [np.flatnonzero(units == u) for u in range(n_units)]
+        pos, groups = draw_unit_windows(members, chosen, sampling.windows_per_unit,
+                                        torch_gen(seed, "audit", "step", "units"))
+        idx = train_idx[pos]
+    x, y = windows.batch(idx)
+    _, pool = per_sample_gradients(target.model, x, y, None)
+    if groups is None:
+        return pool
+    return group_means(pool, torch.from_numpy(groups), int(groups.max()) + 1)  # (W, *s) -> (P, *s)
 
 
 def with_canaries(windows: WindowSet, source_idx: np.ndarray, labels: np.ndarray) -> WindowSet:

@@ -34,7 +34,8 @@ Choices, and why:
   (Clopper-Pearson needs that), and the state is restored at the end.
 - Fast path: used when the class defining `release_samples` also defines the `release` in use
   (`defenses.base.has_closed_form`); otherwise (a plug-in without one, or a subclass that changed
-  `release`) each draw replays `release`, and `slow_trials` caps the trials.
+  `release`) each draw replays `release`, and `slow_trials` caps the trials. A closed form that
+  still costs an SVD per draw (`Defense.costly_draws`, gani-dp) is capped at `costly_trials`.
 Departures: the per-step game ignores subsampling and composition, so eps_LB bounds one step, not
 the run.
 """
@@ -74,7 +75,9 @@ class StepAuditConfig(Config):
     statistic and the threshold; slow_trials: the cap on both when a defense has no closed form;
     warmup_steps: canary-free releases after loading the state; canary_scale: canary norm / clip norm
     (>= 1); canary_norm: the base norm when the defense has no clip norm (None: the batch's largest
-    per-sample norm); canary_param: parameter holding the Dirac (None: largest >= 2-D one);
+    per-sample norm); costly_trials / costly_pilot: the caps when the defense's closed form still
+    costs a matrix decomposition per draw (`Defense.costly_draws`); canary_param: parameter holding
+    the Dirac (None: largest >= 2-D one);
     batch_size: B (None: plan.batch_size); neighbour: "data" (real per-sample gradients) or "zeros"
     (the auditor's own batch of zero gradients); statistics: candidates chosen on the pilot; alpha:
     1 - confidence of each bound; fast: use the defense's closed form where it has one."""
@@ -82,6 +85,8 @@ class StepAuditConfig(Config):
     n_trials: int = 1_000_000
     pilot_trials: int = 100_000
     slow_trials: int = 2_000
+    costly_trials: int = 100_000
+    costly_pilot: int = 10_000
     warmup_steps: int = 0
     canary_scale: float = 1.0
     canary_norm: float | None = None
@@ -93,7 +98,7 @@ class StepAuditConfig(Config):
     fast: bool = True
 
     def validate(self) -> None:
-        for name in ("n_trials", "pilot_trials", "slow_trials"):
+        for name in ("n_trials", "pilot_trials", "slow_trials", "costly_trials", "costly_pilot"):
             v = getattr(self, name)
             require(v >= 4, self, name, v, "must be >= 4")
         require(self.warmup_steps >= 0, self, "warmup_steps", self.warmup_steps, "must be >= 0")
@@ -236,6 +241,8 @@ def audit_step(defense: Defense, source: GradSource, *, config: StepAuditConfig,
     fast = cfg.fast and has_closed_form(defense)
     n_eval, n_pilot = (cfg.n_trials, cfg.pilot_trials) if fast else (min(cfg.n_trials, cfg.slow_trials),
                                                                      min(cfg.pilot_trials, cfg.slow_trials))
+    if fast and defense.costly_draws:  # a closed form that still decomposes a matrix per draw
+        n_eval, n_pilot = min(n_eval, cfg.costly_trials), min(n_pilot, cfg.costly_pilot)
     if not fast:
         log.warning("step audit %s: replaying release %d + %d times (no closed form, or fast=false)",
                     defense.name, n_pilot, n_eval)

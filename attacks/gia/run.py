@@ -45,6 +45,7 @@ from targets.train import TrainedModel
 CHECKPOINTS = ("early", "final")
 log = logging.getLogger(__name__)
 ANY_DEFENSE = "*"
+LOW_RANK = ("gani", "directional", "gani-dp")  # low-rank releases: the adaptive attack is their headline
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -56,9 +57,9 @@ class GiaRunConfig(Config):
     against for the null; workers: processes for the attack jobs."""
 
     attacks: tuple[str, ...] = ("analytic", "invertgrad")
-    extra: dict = dataclasses.field(default_factory=lambda: {"gani": ["adaptive"], "directional": ["adaptive"]})
+    extra: dict = dataclasses.field(default_factory=lambda: {d: ["adaptive"] for d in LOW_RANK})
     headline: dict = dataclasses.field(
-        default_factory=lambda: {ANY_DEFENSE: "invertgrad", "gani": "adaptive", "directional": "adaptive"})
+        default_factory=lambda: {ANY_DEFENSE: "invertgrad", **{d: "adaptive" for d in LOW_RANK}})
     attack_settings: dict = dataclasses.field(default_factory=dict)
     batch_size: int = 1
     n_windows: int = 64
