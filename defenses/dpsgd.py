@@ -21,13 +21,9 @@ from __future__ import annotations
 
 import dataclasses
 
-import numpy as np
-import torch
-
 from core.config import Config, require
 from defenses.accounting import require_accounting
-from defenses.base import Grads, gaussian_draws
-from defenses.gaussian import SAMPLERS, PoissonGaussianDefense, clipped_release, clipped_sum_at
+from defenses.gaussian import SAMPLERS, ClippedGaussianDefense
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -48,21 +44,8 @@ class DpSgdConfig(Config):
         require(self.sampler in SAMPLERS, self, "sampler", self.sampler, f"one of {SAMPLERS}")
 
 
-class DpSgd(PoissonGaussianDefense):
+class DpSgd(ClippedGaussianDefense):
+    """Release and closed form: `defenses.gaussian.ClippedGaussianDefense` on per-example rows."""
+
     name = "dpsgd"
     config_cls = DpSgdConfig
-
-    def clip_norm(self) -> float | None:
-        return float(self.config.max_grad_norm)
-
-    def release(self, grads: Grads, *, generator: torch.Generator) -> Grads:
-        clip = self.config.max_grad_norm
-        return clipped_release(grads, clip, self.sigma, self.plan.batch_size, self.name, generator)
-
-    def release_samples(self, grads: Grads, param: str, index: int, n: int, *,
-                        generator: torch.Generator) -> np.ndarray:
-        """Closed form: (sum_i f_i g_i[index] + sigma C z) / B_exp, the clipped sum computed once."""
-        clip = self.config.max_grad_norm
-        total = clipped_sum_at(grads, clip, param, index, self.name)
-        b_exp = self.plan.batch_size
-        return gaussian_draws(total / b_exp, self.sigma * clip / b_exp, n, generator)

@@ -30,13 +30,10 @@ from __future__ import annotations
 
 import dataclasses
 
-import numpy as np
-import torch
-
 from core.config import Config, require
 from defenses.accounting import require_accounting
-from defenses.base import Grads, UnitSampling, gaussian_draws
-from defenses.gaussian import PoissonGaussianDefense, clipped_release, clipped_sum_at
+from defenses.base import UnitSampling
+from defenses.gaussian import ClippedGaussianDefense
 
 UNIT_KINDS = ("recording", "subject")
 
@@ -62,7 +59,10 @@ class DpSgdUserConfig(Config):
         require_accounting(self)
 
 
-class DpSgdUser(PoissonGaussianDefense):
+class DpSgdUser(ClippedGaussianDefense):
+    """Release and closed form: `defenses.gaussian.ClippedGaussianDefense` on the unit rows
+    {name: (U_b, *shape)} the training loop forms (a window's row under a window plan)."""
+
     name = "dpsgd-user"
     config_cls = DpSgdUserConfig
 
@@ -74,19 +74,3 @@ class DpSgdUser(PoissonGaussianDefense):
         cfg: DpSgdUserConfig = self.config
         return UnitSampling(unit=cfg.privacy_unit, units_per_step=cfg.units_per_step,
                             windows_per_unit=cfg.windows_per_unit)
-
-    def clip_norm(self) -> float | None:
-        return float(self.config.max_grad_norm)
-
-    def release(self, grads: Grads, *, generator: torch.Generator) -> Grads:
-        """grads: {name: (U_b, *shape)}, one row per sampled unit (a window's row under a window plan)."""
-        clip = self.config.max_grad_norm
-        return clipped_release(grads, clip, self.sigma, self.plan.batch_size, self.name, generator)
-
-    def release_samples(self, grads: Grads, param: str, index: int, n: int, *,
-                        generator: torch.Generator) -> np.ndarray:
-        """Closed form, as for `dpsgd`: the clipped sum over unit rows once, then its Gaussian."""
-        clip = self.config.max_grad_norm
-        total = clipped_sum_at(grads, clip, param, index, self.name)
-        b_exp = self.plan.batch_size
-        return gaussian_draws(total / b_exp, self.sigma * clip / b_exp, n, generator)

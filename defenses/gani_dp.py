@@ -34,9 +34,8 @@ from defenses.accounting import require_accounting
 from defenses.base import Grads
 from defenses.gaussian import (
     SAMPLERS,
-    PoissonGaussianDefense,
+    ClippedGaussianDefense,
     clip_factors,
-    clipped_release,
     flat_per_sample,
     per_sample_batch,
     per_sample_norms,
@@ -72,13 +71,10 @@ class GaniDpConfig(Config):
         require(self.power_iters >= 0, self, "power_iters", self.power_iters, "must be >= 0")
 
 
-class GaniDp(PoissonGaussianDefense):
+class GaniDp(ClippedGaussianDefense):
     name = "gani-dp"
     config_cls = GaniDpConfig
     costly_draws = True  # one SVD of the canary tensor per draw
-
-    def clip_norm(self) -> float | None:
-        return float(self.config.max_grad_norm)
 
     def subspace_rank(self) -> int | None:
         return int(self.config.rank)
@@ -94,8 +90,7 @@ class GaniDp(PoissonGaussianDefense):
         return u @ torch.diag_embed(s) @ vh  # (G, m, k) @ (G, k, k) @ (G, k, n) -> (G, m, n)
 
     def release(self, grads: Grads, *, generator: torch.Generator) -> Grads:
-        noised = clipped_release(grads, self.config.max_grad_norm, self.sigma, self.plan.batch_size, self.name,
-                                 generator)
+        noised = super().release(grads, generator=generator)  # DP-SGD's release
         shapes = {name: matrix_shape(g.shape) for name, g in noised.items()}
         groups: dict[tuple[int, int], list[str]] = {}
         for name in noised:

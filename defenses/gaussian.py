@@ -1,17 +1,19 @@
 """The per-sample clipped Gaussian mechanism shared by `dpsgd` and `adaclip` (docs/defenses.md
-sections 3.2 and 3.3): per-sample gradient helpers (batch size, norms, clipping factors, weighted
-sums, noise) and `PoissonGaussianDefense`, the calibration, guarantee and per-step claim of a
+sections 3.2, 3.3, 3.7 and 3.8): per-sample gradient helpers (batch size, norms, clipping factors,
+weighted sums, noise), `PoissonGaussianDefense`, the calibration, guarantee and per-step claim of a
 defense whose only data-dependent release is a sum of per-example vectors of norm <= C plus
-N(0, sigma^2 C^2 I) under Poisson sampling. User plug-ins may build on it too.
+N(0, sigma^2 C^2 I) under Poisson sampling, and `ClippedGaussianDefense`, that mechanism itself
+(dpsgd, dpsgd-user, and gani-dp before its projection). User plug-ins may build on it too.
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from core.config import Config
 from core.errors import ConfigError
 from defenses.accounting import calibrate, gaussian_step_epsilon
-from defenses.base import Defense, Grads, Guarantee, TrainingPlan
+from defenses.base import Defense, Grads, Guarantee, TrainingPlan, gaussian_draws
 
 SAMPLERS = ("poisson", "shuffle")
 _NORM_FLOOR = 1e-6  # keeps the clipping factor finite for zero gradients
@@ -117,3 +119,24 @@ class PoissonGaussianDefense(Defense):
         """One step is a Gaussian mechanism on the clipped sum: sensitivity C, std sigma C."""
         return gaussian_step_epsilon(noise_multiplier=self.sigma, delta=self.plan.delta)
 
+
+
+class ClippedGaussianDefense(PoissonGaussianDefense):
+    """DP-SGD's mechanism on the rows `release` receives (examples for `dpsgd`, units for
+    `dpsgd-user`): clip each row to C = config.max_grad_norm, sum, add N(0, sigma^2 C^2 I), divide
+    by the plan's expected batch size; with its closed form for the step audit."""
+
+    def clip_norm(self) -> float | None:
+        return float(self.config.max_grad_norm)
+
+    def release(self, grads: Grads, *, generator: torch.Generator) -> Grads:
+        return clipped_release(grads, self.config.max_grad_norm, self.sigma, self.plan.batch_size, self.name,
+                               generator)
+
+    def release_samples(self, grads: Grads, param: str, index: int, n: int, *,
+                        generator: torch.Generator) -> np.ndarray:
+        """Closed form: (sum_i f_i g_i[index] + sigma C z) / B_exp, the clipped sum computed once."""
+        clip = self.config.max_grad_norm
+        total = clipped_sum_at(grads, clip, param, index, self.name)
+        b_exp = self.plan.batch_size
+        return gaussian_draws(total / b_exp, self.sigma * clip / b_exp, n, generator)
