@@ -34,6 +34,7 @@ from pipeline.run import (
     start_run_dir,
     write_results,
 )
+from reports.table import status_line
 from targets.data.sources import check_source, load_recordings
 from targets.data.windows import build_windows
 
@@ -149,7 +150,8 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or default_run_dir(cfg)
     start_run_dir(cfg, out)
     try:
-        rows, arrays = run_all(cfg, windows, cache=Cache(args.cache), progress=progress)
+        on_job = None if args.quiet else (lambda job_rows: print(status_line(job_rows), flush=True))
+        rows, arrays = run_all(cfg, windows, cache=Cache(args.cache), progress=progress, on_job=on_job)
     except (InputError, TrainingDiverged) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -32,6 +32,12 @@ def gia_component(attack: str, checkpoint: str, batch_size: int = 1) -> str:
     return f"gia.{attack}.{checkpoint}" + ("" if batch_size == 1 else f".b{batch_size}")
 
 
+def phase_metric(phase: str) -> str:
+    """The RUN metric holding one phase's wall seconds: bank, utility, each family, target_training
+    (when the target was trained, possibly in an earlier run), audit.step / audit.onerun."""
+    return f"time_{phase}_s"
+
+
 # -- (component, metric) pairs read outside their producer --------------------------------------------
 JOB_FROM_CACHE = (RUN, "job_from_cache")
 WALL_S = (RUN, "wall_s")

@@ -7,6 +7,7 @@ family through its entry point (pipeline/families.py).
 """
 from __future__ import annotations
 
+import logging
 import time
 from typing import Any
 
@@ -27,6 +28,7 @@ from targets.evaluate import METRICS, evaluate_utility, mean_metrics, per_record
 from targets.model import count_parameters
 from targets.train import predict
 
+log = logging.getLogger(__name__)
 GUARANTEE_FIELDS = ("kind", "epsilon", "delta", "privacy_unit", "accountant", "sampler")
 
 
@@ -77,6 +79,7 @@ def run_defense(cfg: AuditConfig, name: str, eps: float | None, seed: int, windo
     val_idx = val_idx[:: max(1, len(val_idx) // cfg.run.max_val_windows)]
     recipe = recipe_of(cfg, name, eps, seed)
     models = train_bank(recipe, windows, splits, val_idx, cfg=cfg.bank, cache=cache, progress=progress)
+    phases = {"bank": time.perf_counter() - start}  # phase -> wall seconds of this row (the breakdown)
     bank = Bank(recipe=recipe, windows=windows, splits=splits, val_idx=val_idx, models=models, cache=cache,
                 progress=progress)
     target, train_idx = bank.target, bank.train_idx
@@ -90,11 +93,17 @@ def run_defense(cfg: AuditConfig, name: str, eps: float | None, seed: int, windo
     out += [Measure(schema.GUARANTEE, k, getattr(g, k)) for k in GUARANTEE_FIELDS]
     out.append(Measure(schema.GUARANTEE, "per_step_epsilon", target.defense.per_step_claim()))
     arrays: dict[str, Any] = {schema.ARRAY_TRAJECTORY: utility["example"]}
+    phases["utility"] = time.perf_counter() - start - sum(phases.values())
     for family in (f for f in ATTACK_FAMILIES if f in cfg.run.attacks):  # the families' fixed order
         entry = FAMILIES[family]
+        began = time.perf_counter()
         found = entry.run(bank, getattr(cfg, entry.section))
+        phases[family] = time.perf_counter() - began
+        log.info("%s: %s took %.1f s", recipe.defense, family, phases[family])
         out += found.measures
         arrays.update(found.arrays)
+    out += [Measure(schema.RUN, schema.phase_metric(p), v, "s") for p, v in phases.items()]
+    out.append(Measure(schema.RUN, schema.phase_metric("target_training"), target.train_s, "s"))
     n_params = count_parameters(target.model)
     out += [Measure(schema.RUN, "model", f"{cfg.model.variant} ({n_params / 1e6:.2f}M)"),
             Measure(schema.RUN, "n_params", n_params), Measure(schema.RUN, "n_models", len(models)),

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -47,8 +48,10 @@ def start_run_dir(cfg: AuditConfig, out: Path) -> None:
     atomic_write_text(out / "config.json", cfg.to_json() + "\n")
 
 
-def run_all(cfg: AuditConfig, windows: WindowSet, *, cache: Cache, progress: bool) -> tuple[list[Row], Arrays]:
-    """Every job for every seed; the plots keep the first seed's arrays."""
+def run_all(cfg: AuditConfig, windows: WindowSet, *, cache: Cache, progress: bool,
+            on_job: Callable[[list[Row]], None] | None = None) -> tuple[list[Row], Arrays]:
+    """Every job for every seed; the plots keep the first seed's arrays. `on_job` sees each job's
+    rows as soon as the job is done (the CLI prints a status line)."""
     rows: list[Row] = []
     arrays: Arrays = {}
     for name, eps in jobs(cfg):
@@ -56,6 +59,8 @@ def run_all(cfg: AuditConfig, windows: WindowSet, *, cache: Cache, progress: boo
             new_rows, new_arrays = run_job(cfg, name, eps, seed, windows, cache=cache, progress=progress)
             rows += new_rows
             arrays.setdefault((name, eps), new_arrays)
+            if on_job is not None:
+                on_job(new_rows)
     return rows, arrays
 
 

@@ -158,3 +158,16 @@ def write_tables(rows: list[Row], out_dir: str | Path) -> str:
     atomic_write_text(out_dir / "table.tex", to_latex(table))
     atomic_write_text(out_dir / "table.md", md)
     return md
+
+
+STATUS = ["privacy_unit", "verdict_step", "verdict_onerun", "mia_auc", "gia_success", "tra_advantage", "tra_p",
+          "ate", "wall_s"]
+
+
+def status_line(rows: list[Row]) -> str:
+    """One finished job's summary in one line, for the CLI to print as soon as the job is done:
+    'done gani eps=1 (seed 0): privacy_unit window, verdict_step violated, ...'."""
+    (row,) = build_table(rows)
+    seeds = sorted({r.seed for r in rows})
+    cells = [f"{c} {_cell(row, c)}{' %' if c in FRACTIONS else ''}" for c in STATUS if row.get(c) is not None]
+    return f"done {row_label(str(row['defense']), row['eps_target'])} (seed {seeds[0]}): " + ", ".join(cells)

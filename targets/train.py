@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import time
 from collections.abc import Callable
 from typing import Protocol
 
@@ -88,6 +89,7 @@ class TrainedModel:
     early_state: dict[str, torch.Tensor]  # model weights after `early_checkpoint_epoch`
     early_defense_state: dict
     from_cache: bool
+    train_s: float = float("nan")  # wall time its training took, when it was trained (NaN: not recorded)
 
 
 def make_plan(cfg: TrainConfig, *, n_train: int, eps: float | None, delta: float) -> TrainingPlan:
@@ -242,10 +244,11 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
         model.load_state_dict(cached["model"])
         defense.load_state_dict(cached["defense"])
         return TrainedModel(model, defense, plan, cached["history"], cached["early"],
-                            cached["early_defense"], from_cache=True)
+                            cached["early_defense"], from_cache=True, train_s=float(cached.get("train_s", "nan")))
     if cached_only:
         return None
 
+    started = time.perf_counter()
     gen = torch_gen(seed, "train")  # batches, augmentation, DropPath
     noise_gen = torch_gen(seed, "defense")  # the defense's noise, independent of data order
     opt = torch.optim.SGD(model.parameters(), lr=train_cfg.lr, momentum=train_cfg.momentum)
@@ -295,6 +298,8 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
         if epoch + 1 == train_cfg.early_checkpoint_epoch:
             early = {k: v.detach().clone() for k, v in model.state_dict().items()}
             early_defense = defense.state_dict()
+    train_s = time.perf_counter() - started
     cache.save_state("model", key, {"model": model.state_dict(), "defense": defense.state_dict(),
-                                    "history": history, "early": early, "early_defense": early_defense})
-    return TrainedModel(model, defense, plan, history, early, early_defense, from_cache=False)
+                                    "history": history, "early": early, "early_defense": early_defense,
+                                    "train_s": train_s})
+    return TrainedModel(model, defense, plan, history, early, early_defense, from_cache=False, train_s=train_s)

@@ -73,10 +73,24 @@ def test_smoke_run_writes_config_first_and_every_table(tmp_path: Path, capsys) -
     assert {p.name for p in out.glob("*.png")} >= {"roc-none.png", "gia-none.png", "tra-none.png"}
     lines = (out / "results.jsonl").read_text().splitlines()
     assert all(set(json.loads(x)) >= {"defense", "metric", "value", "component"} for x in lines)
+    numbers = {(r["component"], r["metric"]): r["value"] for r in map(json.loads, lines)}
+    phases = {m: v for (c, m), v in numbers.items() if c == "run" and m.startswith("time_")}
+    assert set(phases) == {f"time_{p}_s" for p in ("bank", "utility", "mia", "gia", "tra", "audit",
+                                                   "target_training")}
+    assert all(v > 0 for v in phases.values())
+    within = sum(v for m, v in phases.items() if m != "time_target_training_s")
+    assert within <= numbers[("run", "wall_s")] <= within + 5.0  # the breakdown covers the row
+    assert numbers[("audit.step", "wall_s")] + numbers[("audit.onerun", "wall_s")] <= phases["time_audit_s"]
     assert "\\toprule" in (out / "table.tex").read_text()
     first = (out / "table.csv").read_text()
     # a re-run with a second seed reuses seed 0's finished job, and the table gets mean and std
-    assert run(tmp_path, "--defense", "none", "--seeds", "2")[0] == 0
+    capsys.readouterr()
+    assert run_audit.main(["--profile", "smoke", "--out", str(out), "--cache", str(tmp_path / "cache"),
+                           "--defense", "none", "--seeds", "2"]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    done = [x for x in printed if x.startswith("done none")]  # one status line per job, as it finishes
+    assert [x.split(":")[0] for x in done] == ["done none (seed 0)", "done none (seed 1)"]
+    assert "privacy_unit none" in done[0] and "ate " in done[0]
     reused = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
     assert {(r["seed"], r["value"]) for r in reused if r["metric"] == "job_from_cache"} == {(0, 1.0), (1, 0.0)}
     n_models = cfg["bank"]["n_models"]

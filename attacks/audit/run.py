@@ -17,6 +17,7 @@ that the other attacks see); it shares the target's recipe but is not the target
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import numpy as np
 import torch
@@ -172,11 +173,15 @@ ONE_RUN = {"whitebox": white_box_audit, "blackbox": one_run_audit}
 
 def run_family(bank: Bank, cfg: AuditRunConfig) -> FamilyResult:
     """The step audit ('audit.step') and, unless disabled, the one-run audit ('audit.onerun')."""
+    began = time.perf_counter()
     out = [Measure(schema.AUDIT_STEP, k, v)
            for k, v in step_audit(bank.target, bank.recipe, bank.windows, bank.train_idx, cfg).items()]
+    out.append(Measure(schema.AUDIT_STEP, "wall_s", time.perf_counter() - began, "s"))
     if cfg.onerun_canaries:
+        began = time.perf_counter()
         heldout = bank.windows.windows_of(bank.splits.test)
         found = ONE_RUN[cfg.onerun](bank.recipe, bank.windows, bank.train_idx, bank.val_idx, heldout, cfg,
                                     cache=bank.cache, progress=bank.progress)
         out += [Measure(schema.AUDIT_ONERUN, k, v) for k, v in found.items()]
+        out.append(Measure(schema.AUDIT_ONERUN, "wall_s", time.perf_counter() - began, "s"))
     return FamilyResult(out)
