@@ -183,7 +183,7 @@ def mia_eps_plot(rows: list[Row], path: Path) -> None:
     auc, lo, hi = _per_seed(rows, MIA_AUC), _per_seed(rows, MIA_AUC_LO), _per_seed(rows, MIA_AUC_HI)
     units = _units(rows)
     fig, ax = plt.subplots(figsize=(6.5, 4))
-    for d, pts in sorted(_curves(auc).items()):
+    for colour, (d, pts) in enumerate(sorted(_curves(auc).items())):
         unit = units.get(d, "window")
         n = max(len(v) for _, v in pts)
         for s in range(n):
@@ -196,7 +196,7 @@ def mia_eps_plot(rows: list[Row], path: Path) -> None:
                     err[0].append(max(v[s] - lo.get((d, e), [np.nan] * n)[s], 0.0))
                     err[1].append(max(hi.get((d, e), [np.nan] * n)[s] - v[s], 0.0))
             ax.errorbar(xs, ys, yerr=err, capsize=3, label=f"{d} ({unit})" if s == 0 else None,
-                        color=f"C{sorted(_curves(auc)).index(d)}", **_style(unit))
+                        color=f"C{colour}", **_style(unit))
     for (d, e), v in auc.items():
         if e is None:
             ax.axhline(float(np.mean(v)), color="k", ls=":", label=f"{d} (no privacy)")

@@ -27,11 +27,12 @@ from core.config import Config, require
 from core.errors import TrainingDiverged
 from core.seeds import torch_gen
 from defenses import plugin_digest
-from defenses.base import Defense, TrainingPlan, UnitSampling
+from defenses.base import Defense, TrainingPlan
 from targets.augment import AugmentConfig, augment, horizontal_transform, yaw_rotation
 from targets.data.windows import WindowSet
 from targets.grads import batch_gradient, group_means, per_example_loss, per_sample_gradients
 from targets.model import ConvXformer, ModelConfig, build_model
+from targets.units import draw_unit_windows, make_unit_plan, unit_ids, unit_members
 
 log = logging.getLogger(__name__)
 DefenseFactory = Callable[[TrainingPlan], Defense]
@@ -97,40 +98,6 @@ def make_plan(cfg: TrainConfig, *, n_train: int, eps: float | None, delta: float
     batch = min(cfg.batch_size, n_train)
     return TrainingPlan(dataset_size=n_train, batch_size=batch, steps=cfg.epochs * math.ceil(n_train / batch),
                         eps=eps, delta=delta)
-
-
-def make_unit_plan(cfg: TrainConfig, sampling: UnitSampling, *, n_train: int, n_units: int, eps: float | None,
-                   delta: float) -> TrainingPlan:
-    """The plan of a unit-level defense: counted in units, with the window plan's number of steps
-    (every defense takes the same number of optimizer steps)."""
-    steps = make_plan(cfg, n_train=n_train, eps=eps, delta=delta).steps
-    return TrainingPlan(dataset_size=n_units, batch_size=min(sampling.units_per_step, n_units), steps=steps,
-                        eps=eps, delta=delta, unit=sampling.unit)
-
-
-def unit_ids(windows: WindowSet, idx: np.ndarray, unit: str) -> np.ndarray:
-    """Dense unit ids 0..U-1 of windows `idx` (U: units among them), by recording or by subject."""
-    if unit == "recording":
-        keys = windows.rec[idx]
-    else:
-        keys = np.array([windows.recordings[r].subject for r in windows.rec[idx]])
-    return np.unique(keys, return_inverse=True)[1].reshape(-1)
-
-
-def draw_unit_windows(members: list[np.ndarray], units: np.ndarray, per_unit: int,
-                      generator: torch.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """(positions, group) for the sampled `units`: at most `per_unit` of each unit's member
-    positions, without replacement, and the row's group 0..len(units)-1."""
-    pos, group = [], []
-    for j, u in enumerate(units):
-        own = members[u]
-        if len(own) > per_unit:
-            own = own[torch.randperm(len(own), generator=generator)[:per_unit].numpy()]
-        pos.append(own)
-        group.append(np.full(len(own), j, dtype=np.int64))
-    if not pos:
-        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    return np.concatenate(pos), np.concatenate(group)
 
 
 def predict(model: ConvXformer, windows: WindowSet, idx: np.ndarray, *, batch: int = 1024) -> np.ndarray:
@@ -226,10 +193,9 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
     if sampling is not None:  # re-plan in units; each extra example is a unit of its own
         units = unit_ids(windows, train_idx, sampling.unit)  # (n,) in 0..U-1
         n_real_units = int(units.max()) + 1 if len(units) else 0
-        plan = make_unit_plan(train_cfg, sampling, n_train=len(train_idx) + n_extra,
-                              n_units=n_real_units + n_extra, eps=eps, delta=delta)
+        plan = make_unit_plan(sampling, steps=plan.steps, n_units=n_real_units + n_extra, eps=eps, delta=delta)
         defense = defense_factory(plan)
-        members = [np.flatnonzero(units == u) for u in range(n_real_units)]
+        members = unit_members(units)
     model = build_model(model_cfg, generator=torch_gen(seed, "init"))
     defense.check_model(model)
     key = content_key({
@@ -272,11 +238,11 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
                 pos, groups = draw_unit_windows(members, chosen[chosen < n_real_units], sampling.windows_per_unit,
                                                 gen)
                 picked, extra = train_idx[pos], chosen[chosen >= n_real_units] - n_real_units
-            elif defense.sampler == "poisson":
-                chosen = np.flatnonzero((torch.rand(total_n, generator=gen) < plan.sample_rate).numpy())
             else:
-                chosen = perm[step * plan.batch_size:(step + 1) * plan.batch_size]
-            if sampling is None:
+                if defense.sampler == "poisson":
+                    chosen = np.flatnonzero((torch.rand(total_n, generator=gen) < plan.sample_rate).numpy())
+                else:
+                    chosen = perm[step * plan.batch_size:(step + 1) * plan.batch_size]
                 picked, extra = train_idx[chosen[chosen < n]], chosen[chosen >= n] - n
             x, y = windows.batch(picked)
             x, y = augment(x, y, train_cfg.augment, generator=gen)

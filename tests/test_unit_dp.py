@@ -17,7 +17,8 @@ from targets.data.synthetic import SyntheticConfig, generate
 from targets.data.windows import build_windows
 from targets.grads import group_means
 from targets.model import ModelConfig
-from targets.train import TrainConfig, draw_unit_windows, make_plan, make_unit_plan, train_model, unit_ids
+from targets.train import TrainConfig, make_plan, train_model
+from targets.units import draw_unit_windows, make_unit_plan, unit_ids
 
 PLAN = TrainingPlan(dataset_size=400, batch_size=8, steps=50, eps=1.0, delta=1e-5)
 SHAPES = {"w": (24, 30), "b": (30,), "c": (6, 4, 3)}
@@ -126,8 +127,9 @@ def test_a_window_plan_makes_every_window_a_unit():
 
 def test_a_window_plan_serialises_as_before_units_existed():
     assert "unit" not in PLAN.to_dict()
-    unit_plan = make_unit_plan(TrainConfig(epochs=2, batch_size=16), UnitSampling(
-        unit="subject", units_per_step=4, windows_per_unit=3), n_train=100, n_units=3, eps=1.0, delta=1e-5)
+    steps = make_plan(TrainConfig(epochs=2, batch_size=16), n_train=100, eps=1.0, delta=1e-5).steps
+    unit_plan = make_unit_plan(UnitSampling(unit="subject", units_per_step=4, windows_per_unit=3), steps=steps,
+                               n_units=3, eps=1.0, delta=1e-5)
     assert unit_plan.to_dict()["unit"] == "subject" and unit_plan.batch_size == 3 and unit_plan.steps == 14
     assert TrainingPlan.from_dict(unit_plan.to_dict()) == unit_plan
 

@@ -33,7 +33,8 @@ from core.results import Measure
 from core.seeds import derive, np_rng, torch_gen
 from targets.data.windows import WindowSet
 from targets.grads import group_means, per_example_loss, per_sample_gradients
-from targets.train import TrainedModel, draw_unit_windows, predict, train_model, unit_ids
+from targets.train import TrainedModel, predict, train_model
+from targets.units import draw_unit_windows, unit_ids, unit_members
 
 ONE_RUN_KINDS = ("whitebox", "blackbox")
 
@@ -95,7 +96,7 @@ def gradient_pool(target: TrainedModel, windows: WindowSet, train_idx: np.ndarra
         units = unit_ids(windows, train_idx, sampling.unit)  # (n,) in 0..U-1
         n_units = int(units.max()) + 1
         chosen = np.sort(rng.choice(n_units, size=min(size, n_units), replace=False))
-        members = [np.flatnonzero(units == u) for u in range(n_units)]
+        members = unit_members(units)
         pos, groups = draw_unit_windows(members, chosen, sampling.windows_per_unit,
                                         torch_gen(seed, "audit", "step", "units"))
         idx = train_idx[pos]
