@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from core.backends import BACKENDS, STATUS_LOGGER
 from core.cache import Cache
 from core.errors import ConfigError, InputError, TrainingDiverged
 from defenses import BUILTIN, DEFENSES
@@ -69,7 +70,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="exit 1 when an attack is stronger than the baseline allows or a proven guarantee "
                         "is violated (the CI gate)")
     p.add_argument("--write-baseline", type=Path, metavar="PATH", help="write a baseline for --check from this run")
-    p.add_argument("--quiet", action="store_true", help="no progress bars, no table on stdout")
+    p.add_argument("--device", help="auto | cpu | cuda | cuda:N (default cpu); a missing GPU exits 2")
+    p.add_argument("--backend", choices=sorted(BACKENDS),
+                   help="where the bank's trainings and the jobs run: local processes (default) or Ray")
+    p.add_argument("--ray-address", metavar="ADDR",
+                   help="join this existing Ray cluster (with --backend ray; default: start a local Ray)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars, no status lines, no table on stdout")
     p.add_argument("--verbose", action="store_true", help="log progress at INFO level")
     return p
 
@@ -104,7 +110,35 @@ def load_config(args: argparse.Namespace) -> AuditConfig:
         choices["bank"] = {"n_models": args.shadows}
     if args.plugins:
         run["plugins"] = [str(Path(f).expanduser().resolve()) for f in args.plugins]
+    if args.device:
+        run["device"] = args.device
+    compute = {k: v for k, v in (("backend", args.backend), ("ray_address", args.ray_address)) if v}
+    if compute:
+        choices["compute"] = compute
     return build_config(args.profile, choices, args.overrides)
+
+
+class _StatusHandler(logging.StreamHandler):
+    """Writes to whatever sys.stderr is when a line is emitted (main() may run many times in one process)."""
+
+    @property
+    def stream(self):  # type: ignore[override]
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value: object) -> None:
+        pass
+
+
+def show_status(on: bool) -> None:
+    """The phase status lines (one per phase of every job) on stderr, unless --quiet."""
+    status = logging.getLogger(STATUS_LOGGER)
+    status.setLevel(logging.INFO if on else logging.WARNING)
+    if not any(isinstance(h, _StatusHandler) for h in status.handlers):
+        handler = _StatusHandler()
+        handler.setFormatter(logging.Formatter("%(asctime)s %(message)s", datefmt="%H:%M:%S"))
+        status.addHandler(handler)
+    status.propagate = False  # not twice with --verbose
 
 
 def _terminate(signum: int, frame: object) -> None:
@@ -131,6 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
+    show_status(not args.quiet)
     progress = not args.quiet and sys.stderr.isatty()
     try:
         if args.report_only is not None:

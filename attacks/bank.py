@@ -24,14 +24,13 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import multiprocessing as mp
 import tempfile
 from typing import Any
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
+from core.backends import Backend, BackendConfig, build_backend
 from core.cache import Cache, content_key
 from core.config import Config, require
 from core.results import Measure
@@ -44,6 +43,7 @@ from targets.model import ModelConfig
 from targets.train import TrainConfig, TrainedModel, rotated_predict, train_model
 
 log = logging.getLogger(__name__)
+LOCAL = build_backend(BackendConfig())  # the default: this machine's processes
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -70,11 +70,14 @@ class Recipe:
     delta: float
     seed: int
     plugins: tuple[str, ...] = ()  # plug-in files a worker process must load to know the defense
+    device: str = "cpu"  # where the models train and predict (core/device.py)
 
     def key(self) -> str:
         payload = {"model": self.model_cfg.to_dict(), "train": self.train_cfg.to_dict(),
                    "defense": self.defense, "settings": self.defense_settings, "eps": self.eps,
                    "delta": self.delta, "seed": self.seed}
+        if self.device != "cpu":  # CPU keys stay those of runs before the device existed
+            payload["device"] = self.device.split(":")[0]
         if self.plugins:  # the plug-ins' content, so an edited file never reuses stale results
             payload["plugins"] = sorted(file_digest(p) for p in self.plugins)
         return content_key(payload)
@@ -95,45 +98,36 @@ def _train_one(recipe: Recipe, windows: WindowSet, splits: Splits, val_idx: np.n
                        train_idx=train_idx, val_idx=val_idx, defense_factory=recipe.build_defense,
                        eps=recipe.eps, delta=recipe.delta, seed=model_seed(recipe.seed, i), cache=cache,
                        label="target" if i == 0 else f"shadow {i}", progress=progress,
-                       cached_only=cached_only)
+                       cached_only=cached_only, device=recipe.device)
 
 
-_WORKER: dict[str, Any] = {}
-
-
-def _init_worker(recipe: Recipe, windows: WindowSet, splits: Splits, val_idx: np.ndarray, root: str) -> None:
-    torch.set_num_threads(1)  # one core per worker process: that is the point of the pool
-    load_plugins(list(recipe.plugins))  # a spawned process starts with the built-in defenses only
-    _WORKER.update(recipe=recipe, windows=windows, splits=splits, val_idx=val_idx, cache=Cache(root))
-
-
-def _work(i: int) -> int:
-    w = _WORKER
-    _train_one(w["recipe"], w["windows"], w["splits"], w["val_idx"], i, w["cache"], False)
+def _train_task(context: tuple, i: int) -> int:
+    """A backend task: train (and cache) model i; the parent loads it from the cache."""
+    recipe, windows, splits, val_idx, root = context
+    load_plugins(list(recipe.plugins))  # a fresh worker starts with the built-in defenses only
+    _train_one(recipe, windows, splits, val_idx, i, Cache(root), False)
     return i
 
 
 def train_bank(recipe: Recipe, windows: WindowSet, splits: Splits, val_idx: np.ndarray, *,
-               cfg: BankConfig, cache: Cache, progress: bool = False) -> list[TrainedModel]:
-    """Train (or load) models 0..K-1; model i trains on the windows of `splits.members(i)`."""
+               cfg: BankConfig, cache: Cache, progress: bool = False,
+               backend: Backend | None = None) -> list[TrainedModel]:
+    """Train (or load) models 0..K-1; model i trains on the windows of `splits.members(i)`.
+
+    Missing models train as backend tasks (local: `cfg.workers` processes, one thread each; Ray:
+    one task per model) and are then loaded from the cache; with one local worker they train here."""
     k = splits.keep.shape[0]
     if k != cfg.n_models:
         raise ValueError(f"splits hold {k} models, BankConfig.n_models={cfg.n_models}")
+    backend = backend or LOCAL
     with tempfile.TemporaryDirectory(prefix="bank-") as tmp:
         work_cache = cache if cache.root is not None else Cache(tmp)
         have = [_train_one(recipe, windows, splits, val_idx, i, work_cache, False, cached_only=True)
                 for i in range(k)]
         missing = [i for i in range(k) if have[i] is None]
-        if cfg.workers > 1 and len(missing) > 1:
-            ctx = mp.get_context("spawn")  # fork after torch's thread pools start can deadlock
-            # Pool.__exit__ terminates the workers, so an interrupted run leaves no orphan training
-            with ctx.Pool(min(cfg.workers, len(missing)), initializer=_init_worker,
-                          initargs=(recipe, windows, splits, val_idx, str(work_cache.root))) as pool:
-                done = pool.imap_unordered(_work, missing)
-                for _ in tqdm(done, total=len(missing), desc=f"models [{recipe.defense}]", disable=not progress):
-                    pass
-                pool.close()  # a clean shutdown on success: terminate() is for interrupts only
-                pool.join()
+        if backend.remote or (cfg.workers > 1 and len(missing) > 1):
+            backend.map(_train_task, (recipe, windows, splits, val_idx, str(work_cache.root)), missing,
+                        workers=cfg.workers, desc=f"models [{recipe.defense}]", progress=progress)
         # Sequential, or loading what the workers cached: the same function, the same keys.
         models = [have[i] or _train_one(recipe, windows, splits, val_idx, i, work_cache, progress)
                   for i in range(k)]
@@ -205,6 +199,7 @@ class Bank:
     models: list[TrainedModel]  # model 0 is the target
     cache: Cache
     progress: bool = False
+    backend: Backend = LOCAL  # where the attack families send their independent jobs
 
     @property
     def target(self) -> TrainedModel:

@@ -18,7 +18,8 @@ from core.io import atomic_write
 def pack(obj: Any) -> Any:
     """numpy arrays -> tensors and numpy scalars -> Python numbers, recursively."""
     if isinstance(obj, np.ndarray):
-        return torch.from_numpy(np.ascontiguousarray(obj))
+        flat = np.ascontiguousarray(obj)
+        return torch.from_numpy(flat if flat.flags.writeable else flat.copy())  # Ray hands out read-only arrays
     if isinstance(obj, np.generic):
         return obj.item()
     if isinstance(obj, dict):

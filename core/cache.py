@@ -30,7 +30,7 @@ class Cache:
     """Files under `root/<kind>/<key>.<ext>`; a `None` root disables caching (always a miss)."""
 
     def __init__(self, root: str | Path | None) -> None:
-        self.root = Path(root) if root is not None else None
+        self.root = Path(root).expanduser().absolute() if root is not None else None  # the same for every worker
 
     def _path(self, kind: str, key: str, ext: str) -> Path | None:
         return None if self.root is None else self.root / kind / f"{key}.{ext}"

@@ -21,8 +21,8 @@ def np_rng(seed: int, *purpose: object) -> np.random.Generator:
     return np.random.default_rng(derive(seed, *purpose))
 
 
-def torch_gen(seed: int, *purpose: object) -> torch.Generator:
-    """A CPU torch Generator for one purpose."""
-    g = torch.Generator()
+def torch_gen(seed: int, *purpose: object, device: str | torch.device = "cpu") -> torch.Generator:
+    """A torch Generator for one purpose, on `device` (a GPU's draws are reproducible per device kind)."""
+    g = torch.Generator(device=torch.device(device))
     g.manual_seed(derive(seed, *purpose))
     return g

@@ -21,8 +21,10 @@ from attacks.bank import BankConfig
 from attacks.gia.run import GiaRunConfig
 from attacks.mia.run import MiaRunConfig
 from attacks.tra.game import TraConfig
+from core.backends import BackendConfig
 from core.cache import content_key
 from core.config import Config, require
+from core.device import valid_spec
 from core.errors import ConfigError
 from defenses import DEFENSES, file_digest, load_plugins
 from targets.data.sources import DataConfig
@@ -47,6 +49,7 @@ class RunConfig(Config):
     max_val_windows: int = 4000
     attacks: tuple[str, ...] = ATTACK_FAMILIES
     plugins: tuple[str, ...] = ()  # files whose DEFENSES dicts add defenses (docs/plugins.md)
+    device: str = "cpu"  # cpu, cuda[:N]; the CLI resolves auto before the config is written (core/device.py)
 
     def validate(self) -> None:
         require(len(self.defenses) > 0, self, "defenses", self.defenses, "name at least one defense")
@@ -60,6 +63,7 @@ class RunConfig(Config):
             require(a in ATTACK_FAMILIES, self, "attacks", a, f"unknown attack family; choose from {ATTACK_FAMILIES}")
         require(self.seeds >= 1, self, "seeds", self.seeds, "must be >= 1")
         require(self.max_val_windows >= 1, self, "max_val_windows", self.max_val_windows, "must be >= 1")
+        require(valid_spec(self.device), self, "device", self.device, "expected auto, cpu, cuda or cuda:N")
 
     @property
     def seed_list(self) -> list[int]:
@@ -81,6 +85,7 @@ class AuditConfig(Config):
     gia: GiaRunConfig = dataclasses.field(default_factory=GiaRunConfig)
     tra: TraConfig = dataclasses.field(default_factory=TraConfig)
     audit: AuditRunConfig = dataclasses.field(default_factory=AuditRunConfig)
+    compute: BackendConfig = dataclasses.field(default_factory=BackendConfig)  # where jobs run, not what they compute
     defense_settings: dict = dataclasses.field(default_factory=dict)
 
     def validate(self) -> None:
@@ -110,7 +115,11 @@ def job_key(cfg: AuditConfig, name: str, eps: float | None, seed: int) -> str:
     """The identity of one row's job: everything that determines its numbers, and nothing else."""
     d = cfg.to_dict()
     d.pop("profile")
-    d["run"] = {k: v for k, v in d["run"].items() if k not in ("defenses", "eps", "seeds", "seed", "plugins")}
+    d.pop("compute")  # the backend changes where a job runs, never its numbers
+    dropped = ("defenses", "eps", "seeds", "seed", "plugins") + (("device",) if cfg.run.device == "cpu" else ())
+    d["run"] = {k: v for k, v in d["run"].items() if k not in dropped}  # a CPU job keeps its pre-device key
+    if "device" in d["run"]:
+        d["run"]["device"] = cfg.run.device.split(":")[0]  # cuda:0 and cuda:1 compute alike
     d["run"]["plugin_files"] = sorted(file_digest(p) for p in cfg.run.plugins)  # their content, not their paths
     d["defense_settings"] = cfg.defense_config(name).to_dict()
     return content_key([d, name, eps, seed])

@@ -13,9 +13,10 @@ from typing import Any
 
 import numpy as np
 
-from attacks.bank import Bank, Recipe, train_bank
+from attacks.bank import LOCAL, Bank, Recipe, train_bank
 from core import schema
 from core.arrays import pack, unpack
+from core.backends import STATUS_LOGGER, Backend
 from core.cache import Cache
 from core.results import Measure, Row
 from core.seeds import np_rng
@@ -28,25 +29,25 @@ from targets.evaluate import METRICS, evaluate_utility, mean_metrics, per_record
 from targets.model import count_parameters
 from targets.train import predict
 
-log = logging.getLogger(__name__)
+status = logging.getLogger(STATUS_LOGGER)  # one line per phase (the CLI shows it)
 GUARANTEE_FIELDS = ("kind", "epsilon", "delta", "privacy_unit", "accountant", "sampler")
 
 
 def recipe_of(cfg: AuditConfig, name: str, eps: float | None, seed: int) -> Recipe:
     return Recipe(model_cfg=cfg.model, train_cfg=cfg.train, defense=name,
                   defense_settings=cfg.defense_config(name).to_dict(), eps=eps, delta=cfg.run.delta, seed=seed,
-                  plugins=cfg.run.plugins)
+                  plugins=cfg.run.plugins, device=cfg.run.device)
 
 
 def run_job(cfg: AuditConfig, name: str, eps: float | None, seed: int, windows: WindowSet, *,
-            cache: Cache, progress: bool) -> tuple[list[Row], dict[str, Any]]:
+            cache: Cache, progress: bool, backend: Backend = LOCAL) -> tuple[list[Row], dict[str, Any]]:
     """One row's rows and plot arrays, from the cache when this exact job has finished before."""
     key = job_key(cfg, name, eps, seed)
     done = cache.load_state("job", key)
     if done is not None:
         rows, arrays = [Row(**r) for r in done["rows"]], unpack(done["arrays"])
     else:
-        rows, arrays = run_defense(cfg, name, eps, seed, windows, cache=cache, progress=progress)
+        rows, arrays = run_defense(cfg, name, eps, seed, windows, cache=cache, progress=progress, backend=backend)
         cache.save_state("job", key, {"rows": [r.to_dict() for r in rows], "arrays": pack(arrays)})
     flag = Measure(*schema.JOB_FROM_CACHE, float(done is not None))
     return rows + [flag.row(defense=name, eps_target=eps, seed=seed)], arrays
@@ -67,7 +68,7 @@ def bank_utility(models: list, windows: WindowSet, test: np.ndarray, target: dic
 
 
 def run_defense(cfg: AuditConfig, name: str, eps: float | None, seed: int, windows: WindowSet, *,
-                cache: Cache, progress: bool) -> tuple[list[Row], dict[str, Any]]:
+                cache: Cache, progress: bool, backend: Backend = LOCAL) -> tuple[list[Row], dict[str, Any]]:
     """Train the bank under one (defense, eps) with run seed `seed`, measure utility, run the attacks.
 
     Returns the result rows and the arrays the plots need (ROC curves, sample trajectories).
@@ -78,10 +79,14 @@ def run_defense(cfg: AuditConfig, name: str, eps: float | None, seed: int, windo
     val_idx = windows.windows_of(splits.val)
     val_idx = val_idx[:: max(1, len(val_idx) // cfg.run.max_val_windows)]
     recipe = recipe_of(cfg, name, eps, seed)
-    models = train_bank(recipe, windows, splits, val_idx, cfg=cfg.bank, cache=cache, progress=progress)
+    label = f"{name} eps={eps} seed {seed}" if eps is not None else f"{name} seed {seed}"
+    status.info("[%s] bank: %d models", label, cfg.bank.n_models)
+    models = train_bank(recipe, windows, splits, val_idx, cfg=cfg.bank, cache=cache, progress=progress,
+                        backend=backend)
     phases = {"bank": time.perf_counter() - start}  # phase -> wall seconds of this row (the breakdown)
+    status.info("[%s] bank done in %.0f s (%d from cache)", label, phases["bank"], sum(m.from_cache for m in models))
     bank = Bank(recipe=recipe, windows=windows, splits=splits, val_idx=val_idx, models=models, cache=cache,
-                progress=progress)
+                progress=progress, backend=backend)
     target, train_idx = bank.target, bank.train_idx
     utility = evaluate_utility(target.model, windows, splits.test,
                                train_speed=mean_speed(windows.target[train_idx]))
@@ -97,9 +102,10 @@ def run_defense(cfg: AuditConfig, name: str, eps: float | None, seed: int, windo
     for family in (f for f in ATTACK_FAMILIES if f in cfg.run.attacks):  # the families' fixed order
         entry = FAMILIES[family]
         began = time.perf_counter()
+        status.info("[%s] %s ...", label, family)
         found = entry.run(bank, getattr(cfg, entry.section))
         phases[family] = time.perf_counter() - began
-        log.info("%s: %s took %.1f s", recipe.defense, family, phases[family])
+        status.info("[%s] %s done in %.0f s", label, family, phases[family])
         out += found.measures
         arrays.update(found.arrays)
     out += [Measure(schema.RUN, schema.phase_metric(p), v, "s") for p, v in phases.items()]

@@ -8,17 +8,22 @@ Nothing here prints: the CLI (run_audit.py) does.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
+import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from core.arrays import load_arrays, save_arrays
+from core.backends import BACKENDS, build_backend
 from core.cache import Cache
+from core.device import resolve_device
 from core.errors import InputError
 from core.io import atomic_write_text
 from core.results import Row, read_rows, write_rows
+from defenses import load_plugins
 from pipeline.config import AuditConfig, from_dict, gate_digest, jobs, load_profile, run_digest
 from pipeline.job import run_job
 from reports.check import CheckResult, check, make_baseline, read_baseline, write_baseline
@@ -35,7 +40,12 @@ def build_config(profile: str, choices: dict[str, dict[str, Any]], overrides: li
     data = load_profile(profile)
     for section, values in choices.items():
         data.setdefault(section, {}).update(values)
-    return from_dict(data).with_overrides(overrides)
+    cfg = from_dict(data).with_overrides(overrides)
+    BACKENDS[cfg.compute.backend].check()  # e.g. Ray not installed: bad input, before anything is written
+    device = resolve_device(cfg.run.device)  # auto -> what this machine has; an absent GPU is bad input
+    if device == cfg.run.device:
+        return cfg
+    return dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, device=device))
 
 
 def default_run_dir(cfg: AuditConfig) -> Path:
@@ -48,19 +58,43 @@ def start_run_dir(cfg: AuditConfig, out: Path) -> None:
     atomic_write_text(out / "config.json", cfg.to_json() + "\n")
 
 
+def _job_task(context: tuple, job: tuple[str, float | None, int]) -> tuple[list[Row], dict[str, Any]]:
+    """A backend task: one (defense, eps, seed) job; its bank and attack jobs are tasks of the same backend."""
+    cfg, windows, root, backend = context
+    load_plugins(list(cfg.run.plugins))  # a fresh worker knows the built-in defenses only
+    name, eps, seed = job
+    return run_job(cfg, name, eps, seed, windows, cache=Cache(root), progress=False, backend=backend)
+
+
 def run_all(cfg: AuditConfig, windows: WindowSet, *, cache: Cache, progress: bool,
             on_job: Callable[[list[Row]], None] | None = None) -> tuple[list[Row], Arrays]:
-    """Every job for every seed; the plots keep the first seed's arrays. `on_job` sees each job's
-    rows as soon as the job is done (the CLI prints a status line)."""
+    """Every job for every seed, on the config's backend; the plots keep the first seed's arrays.
+    `on_job` sees each job's rows as soon as the job is done (the CLI prints a status line); the
+    rows come back in job order whatever order the jobs finish in."""
+    todo = [(name, eps, seed) for name, eps in jobs(cfg) for seed in cfg.run.seed_list]
+    backend = build_backend(cfg.compute)
+    results: dict[int, tuple[list[Row], dict[str, Any]]] = {}
+    try:
+        if backend.remote and len(todo) > 1:  # jobs in parallel, each a task with its own bank tasks
+            if cache.root is None:
+                raise InputError("--backend ray needs a cache folder every worker sees (--cache DIR)")
+            threads = max(1, math.ceil(cfg.compute.job_cpus))  # a job's own phases use what it asked for
+            done = backend.imap_unordered(_job_task, (cfg, windows, str(cache.root), backend), todo, workers=1,
+                                          threads=threads, job=True)
+        else:
+            done = ((i, run_job(cfg, n, e, s, windows, cache=cache, progress=progress, backend=backend))
+                    for i, (n, e, s) in enumerate(todo))
+        for i, result in done:
+            results[i] = result
+            if on_job is not None:
+                on_job(result[0])
+    finally:
+        backend.close()
     rows: list[Row] = []
     arrays: Arrays = {}
-    for name, eps in jobs(cfg):
-        for seed in cfg.run.seed_list:
-            new_rows, new_arrays = run_job(cfg, name, eps, seed, windows, cache=cache, progress=progress)
-            rows += new_rows
-            arrays.setdefault((name, eps), new_arrays)
-            if on_job is not None:
-                on_job(new_rows)
+    for i, (name, eps, _) in enumerate(todo):
+        rows += results[i][0]
+        arrays.setdefault((name, eps), results[i][1])
     return rows, arrays
 
 

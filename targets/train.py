@@ -24,6 +24,7 @@ from tqdm.auto import tqdm
 
 from core.cache import Cache, content_key
 from core.config import Config, require
+from core.device import model_device
 from core.errors import TrainingDiverged
 from core.seeds import torch_gen
 from defenses import plugin_digest
@@ -112,12 +113,13 @@ def rotated_predict(model: ConvXformer, windows: WindowSet, idx: np.ndarray, yaw
     model.eval()
     out, tgt = [], []
     rot = yaw_rotation(yaw)
+    device = model_device(model)
     with torch.no_grad():
         for lo in range(0, len(idx), batch):
             x, y = windows.batch(idx[lo:lo + batch])
             if yaw != 0.0:
                 x, y = horizontal_transform(x, y, rot.expand(len(x), 2, 2))  # (2, 2) -> (B, 2, 2)
-            out.append(model(x).numpy())
+            out.append(model(x.to(device)).cpu().numpy())
             tgt.append(y.numpy())
     if not out:
         return np.zeros((0, 2), dtype=np.float32), np.zeros((0, 2), dtype=np.float32)
@@ -129,7 +131,8 @@ def predictor(model: ConvXformer) -> Callable[[np.ndarray], np.ndarray]:
     def predict_windows(x: np.ndarray) -> np.ndarray:
         model.eval()
         with torch.no_grad():
-            return model(torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))).numpy()
+            x_t = torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)).to(model_device(model))
+            return model(x_t).cpu().numpy()
     return predict_windows
 
 
@@ -152,9 +155,10 @@ def train_step(model: ConvXformer, defense: Defense, opt: torch.optim.Optimizer,
     """
     if defense.per_sample:
         losses, grads = per_sample_gradients(model, x, y, drop_u)
-        loss = losses.mean() if len(losses) else torch.zeros(())
+        loss = losses.mean() if len(losses) else x.new_zeros(())
         if groups is not None and len(groups):
-            grads = group_means(grads, torch.from_numpy(groups), int(groups.max()) + 1)  # (B, *s) -> (U_b, *s)
+            unit_of = torch.from_numpy(groups).to(x.device)
+            grads = group_means(grads, unit_of, int(groups.max()) + 1)  # (B, *s) -> (U_b, *s)
     else:
         loss, grads = batch_gradient(model, x, y, drop_u)
     if not torch.isfinite(loss):
@@ -163,10 +167,10 @@ def train_step(model: ConvXformer, defense: Defense, opt: torch.optim.Optimizer,
         like = grads if defense.per_sample else {k: g.unsqueeze(0) for k, g in grads.items()}  # shape -> (1, *shape)
         extra = probe.gradients(picked_extra, like, defense)
         if defense.per_sample:
-            grads = {k: torch.cat([g, extra[k].to(g.dtype)]) for k, g in grads.items()}  # (B + k, *shape)
+            grads = {k: torch.cat([g, extra[k].to(g)]) for k, g in grads.items()}  # (B + k, *shape)
         else:
             b, k_extra = len(x), len(picked_extra)
-            grads = {k: (b * g + extra[k].sum(0).to(g.dtype)) / (b + k_extra) for k, g in grads.items()}
+            grads = {k: (b * g + extra[k].sum(0).to(g)) / (b + k_extra) for k, g in grads.items()}
     released = defense.release(grads, generator=generator)
     if probe is not None:
         probe.record(released)
@@ -176,15 +180,24 @@ def train_step(model: ConvXformer, defense: Defense, opt: torch.optim.Optimizer,
     return loss
 
 
+def _on_cpu(state: dict) -> dict:
+    """A defense state with its tensors on the CPU (the cache's device; dicts nest)."""
+    return {k: _on_cpu(v) if isinstance(v, dict) else v.cpu() if isinstance(v, torch.Tensor) else v
+            for k, v in state.items()}
+
+
 def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: WindowSet,
                 train_idx: np.ndarray, val_idx: np.ndarray, defense_factory: DefenseFactory,
                 eps: float | None, delta: float, seed: int, cache: Cache, label: str = "model",
                 progress: bool = False, cached_only: bool = False,
-                probe: StepProbe | None = None) -> TrainedModel | None:
+                probe: StepProbe | None = None, device: str = "cpu") -> TrainedModel | None:
     """Train one ConvXformer on windows `train_idx` under the defense built by `defense_factory`.
 
     cached_only: return the cached model, or None when it is not cached (nothing is trained).
     probe: extra gradient examples in the training set, and a record of every release (StepProbe).
+    device: where the model, its gradients and the defense's noise live. Batches, augmentation and
+    DropPath draws stay on the CPU generator, so every device sees the same data; the noise comes
+    from a generator on the device. A non-CPU device is part of the cache key.
     """
     n_extra = probe.n_examples if probe is not None else 0
     plan = make_plan(train_cfg, n_train=len(train_idx) + n_extra, eps=eps, delta=delta)
@@ -196,7 +209,7 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
         plan = make_unit_plan(sampling, steps=plan.steps, n_units=n_real_units + n_extra, eps=eps, delta=delta)
         defense = defense_factory(plan)
         members = unit_members(units)
-    model = build_model(model_cfg, generator=torch_gen(seed, "init"))
+    model = build_model(model_cfg, generator=torch_gen(seed, "init")).to(device)  # the same init on every device
     defense.check_model(model)
     key = content_key({
         "model": model_cfg.to_dict(), "train": train_cfg.to_dict(), "defense": defense.name,
@@ -204,6 +217,7 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
         "members": content_key(np.sort(train_idx).tolist()), "seed": seed,
         **({"plugin": code} if (code := plugin_digest(type(defense))) else {}),
         **({"probe": probe.key()} if probe is not None else {}),
+        **({"device": torch.device(device).type} if device != "cpu" else {}),
     })
     cached = cache.load_state("model", key)
     if cached is not None:
@@ -216,7 +230,7 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
 
     started = time.perf_counter()
     gen = torch_gen(seed, "train")  # batches, augmentation, DropPath
-    noise_gen = torch_gen(seed, "defense")  # the defense's noise, independent of data order
+    noise_gen = torch_gen(seed, "defense", device=device)  # the defense's noise, independent of data order
     opt = torch.optim.SGD(model.parameters(), lr=train_cfg.lr, momentum=train_cfg.momentum)
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
         opt, factor=train_cfg.plateau_factor, patience=train_cfg.plateau_patience)
@@ -247,6 +261,7 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
             x, y = windows.batch(picked)
             x, y = augment(x, y, train_cfg.augment, generator=gen)
             drop_u = torch.rand(len(picked), model.n_drop, generator=gen)
+            x, y, drop_u = x.to(device), y.to(device), drop_u.to(device)
             loss = train_step(model, defense, opt, x, y, drop_u, generator=noise_gen, probe=probe,
                               picked_extra=extra if n_extra else None, groups=groups)
             if not torch.isfinite(loss):
@@ -262,10 +277,12 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
         bar.set_postfix(train=f"{total / max(count, 1):.3f}", val=f"{val:.3f}")
         log.info("%s epoch %d: train %.4f val %.4f", label, epoch + 1, total / max(count, 1), val)
         if epoch + 1 == train_cfg.early_checkpoint_epoch:
-            early = {k: v.detach().clone() for k, v in model.state_dict().items()}
-            early_defense = defense.state_dict()
+            early = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+            early_defense = _on_cpu(defense.state_dict())
     train_s = time.perf_counter() - started
-    cache.save_state("model", key, {"model": model.state_dict(), "defense": defense.state_dict(),
+    defense.load_state_dict(_on_cpu(defense.state_dict()))  # as a cached model's: attacks read it on the CPU
+    cache.save_state("model", key, {"model": {k: v.cpu() for k, v in model.state_dict().items()},
+                                    "defense": _on_cpu(defense.state_dict()),
                                     "history": history, "early": early, "early_defense": early_defense,
                                     "train_s": train_s})
     return TrainedModel(model, defense, plan, history, early, early_defense, from_cache=False, train_s=train_s)

@@ -87,8 +87,13 @@ def test_smoke_run_writes_config_first_and_every_table(tmp_path: Path, capsys) -
     capsys.readouterr()
     assert run_audit.main(["--profile", "smoke", "--out", str(out), "--cache", str(tmp_path / "cache"),
                            "--defense", "none", "--seeds", "2"]) == 0
-    printed = capsys.readouterr().out.splitlines()
+    captured = capsys.readouterr()
+    printed = captured.out.splitlines()
     done = [x for x in printed if x.startswith("done none")]  # one status line per job, as it finishes
+    phases_shown = [x.split("] ", 1)[1] for x in captured.err.splitlines() if "[none seed 1]" in x]
+    assert phases_shown[0] == f"bank: {cfg['bank']['n_models']} models" and phases_shown[1].startswith("bank done in")
+    assert [p for p in phases_shown if p.endswith(" ...")] == [f"{f} ..." for f in cfg["run"]["attacks"]]
+    assert not any("[none seed 0]" in x for x in captured.err.splitlines())  # a finished job runs no phase
     assert [x.split(":")[0] for x in done] == ["done none (seed 0)", "done none (seed 1)"]
     assert "privacy_unit none" in done[0] and "ate " in done[0]
     reused = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]

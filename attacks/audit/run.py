@@ -29,6 +29,7 @@ from attacks.bank import Bank, FamilyResult, Recipe, model_seed
 from core import schema
 from core.cache import Cache, content_key
 from core.config import Config, require
+from core.device import model_device
 from core.results import Measure
 from core.seeds import derive, np_rng, torch_gen
 from targets.data.windows import WindowSet
@@ -101,7 +102,9 @@ def gradient_pool(target: TrainedModel, windows: WindowSet, train_idx: np.ndarra
                                         torch_gen(seed, "audit", "step", "units"))
         idx = train_idx[pos]
     x, y = windows.batch(idx)
-    _, pool = per_sample_gradients(target.model, x, y, None)
+    device = model_device(target.model)
+    _, pool = per_sample_gradients(target.model, x.to(device), y.to(device), None)
+    pool = {k: g.cpu() for k, g in pool.items()}  # the audit's draws run on the CPU (docs/architecture.md section 8)
     if groups is None:
         return pool
     return group_means(pool, torch.from_numpy(groups), int(groups.max()) + 1)  # (W, *s) -> (P, *s)
@@ -138,7 +141,8 @@ def one_run_audit(recipe: Recipe, windows: WindowSet, train_idx: np.ndarray, val
         model_cfg=recipe.model_cfg, train_cfg=recipe.train_cfg, windows=aug,
         train_idx=np.concatenate([train_idx, canary_idx[included]]), val_idx=val_idx,
         defense_factory=recipe.build_defense, eps=recipe.eps, delta=recipe.delta,
-        seed=model_seed(derive(recipe.seed, "audit"), 0), cache=cache, label="audit", progress=progress)
+        seed=model_seed(derive(recipe.seed, "audit"), 0), cache=cache, label="audit", progress=progress,
+        device=recipe.device)
     pred = torch.from_numpy(predict(trained.model, aug, canary_idx))
     loss = per_example_loss(pred, torch.from_numpy(aug.target[canary_idx])).numpy()  # (m,)
     res = best_one_run_guesses(-loss, included, delta=recipe.delta, beta=cfg.beta)

@@ -66,7 +66,7 @@ class DiracCanaries:
 
     def record(self, released: Grads) -> None:
         for param, (which, coords) in self.by_param.items():
-            self.scores[which] += released[param].detach().reshape(-1).double().numpy()[coords]
+            self.scores[which] += released[param].detach().reshape(-1).double().cpu().numpy()[coords]
 
 
 def choose_cells(model_cfg: ModelConfig, windows: WindowSet, train_idx: np.ndarray, defense: Defense, *, m: int,
@@ -141,7 +141,7 @@ def white_box_one_run(recipe: Recipe, windows: WindowSet, train_idx: np.ndarray,
     trained = train_model(model_cfg=recipe.model_cfg, train_cfg=train_cfg, windows=windows, train_idx=train_idx,
                           val_idx=val_idx, defense_factory=recipe.build_defense, eps=recipe.eps,
                           delta=recipe.delta, seed=seed, cache=Cache(None), label="audit (white box)",
-                          progress=progress, probe=probe)
+                          progress=progress, probe=probe, device=recipe.device)
     g = trained.defense.guarantee()
     claim = g.epsilon if g.kind != "none" else None
     out = WhiteBoxOutcome(probe.scores.copy(), included, float(trained.history[-1]["val_loss"]),

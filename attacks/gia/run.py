@@ -19,21 +19,20 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import multiprocessing as mp
 import time
 import types
 from typing import Any
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
-from attacks.bank import Bank, FamilyResult, Recipe
+from attacks.bank import LOCAL, Bank, FamilyResult, Recipe
 from attacks.gia.base import Observation, observe
 from attacks.gia.evaluate import Reference, score_setting, summarize
 from attacks.gia.metrics import chance_rs
 from attacks.gia.registry import GIA_ATTACKS
 from core import schema
+from core.backends import Backend
 from core.config import Config, require
 from core.results import Measure
 from core.seeds import derive, np_rng, torch_gen
@@ -158,23 +157,28 @@ def draw_windows(windows: WindowSet, candidates: np.ndarray, n: int, rng: np.ran
 
 
 def _pack(observations: list[Observation]) -> tuple[dict, list[dict]]:
-    """Observations of one state as numpy (torch tensors would travel as shared-memory handles): the
-    common fields once, the released gradients per observation."""
+    """Observations of one state as plain data (numpy; a config as its dict, so that a plug-in
+    defense's class need not be importable where the job is unpickled): the common fields once,
+    the released gradients per observation."""
     first = observations[0]
     common = {f.name: getattr(first, f.name) for f in dataclasses.fields(first) if f.name != "released"}
-    common["state"] = {k: v.numpy() for k, v in first.state.items()}
-    return common, [{k: v.numpy() for k, v in o.released.items()} for o in observations]
+    common["state"] = {k: v.cpu().numpy() for k, v in first.state.items()}
+    common["defense_config"] = first.defense_config.to_dict()
+    return common, [{k: v.cpu().numpy() for k, v in o.released.items()} for o in observations]
 
 
 def _unpack(common: dict, released: list[dict]) -> list[Observation]:
     state = types.MappingProxyType({k: torch.from_numpy(v) for k, v in common["state"].items()})
-    return [Observation(**{**common, "state": state,
+    config = DEFENSES[common["defense_name"]].config_cls.from_dict(common["defense_config"])
+    return [Observation(**{**common, "state": state, "defense_config": config,
                            "released": types.MappingProxyType({k: torch.from_numpy(v) for k, v in r.items()})})
             for r in released]
 
 
-def _solve(job: tuple) -> tuple[np.ndarray, np.ndarray]:
-    """One job (attack, settings, packed observations, seeds): stacked reconstructions (K, B, 6, T), (K, B, 2)."""
+def _solve(plugins: tuple[str, ...], job: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """A backend task: one job (attack, settings, packed observations, seeds), solved on the CPU;
+    stacked reconstructions (K, B, 6, T), (K, B, 2)."""
+    load_plugins(list(plugins))  # a fresh worker knows the built-in defenses only
     name, settings, (common, released), seeds = job
     attack = GIA_ATTACKS[name](GIA_ATTACKS[name].config_cls.from_dict(settings))
     gens = [torch.Generator().manual_seed(s) for s in seeds]
@@ -185,25 +189,12 @@ def _solve(job: tuple) -> tuple[np.ndarray, np.ndarray]:
     return (np.stack([r.x_hat.detach().numpy() for r in recs]), np.stack([r.y_hat.detach().numpy() for r in recs]))
 
 
-def _init_worker(level: int, plugins: tuple[str, ...]) -> None:
-    torch.set_num_threads(1)  # one core per process: a vmapped stack does not use a second thread
-    logging.basicConfig(level=level)
-    # before any job is unpickled: a plug-in defense's config class travels inside the observations
-    load_plugins(list(plugins))
-
-
-def _run_jobs(jobs: list[tuple], workers: int, progress: bool,
-              plugins: tuple[str, ...] = ()) -> list[tuple[np.ndarray, np.ndarray]]:
-    if workers <= 1 or len(jobs) <= 1:
-        return [_solve(j) for j in tqdm(jobs, desc="gia jobs", disable=not progress, leave=False)]
-    order = sorted(range(len(jobs)), key=lambda i: -len(jobs[i][2][1]) * jobs[i][2][0]["batch_size"])  # big first
-    ctx = mp.get_context("spawn")  # fork after torch's thread pools start can deadlock
-    with ctx.Pool(min(workers, len(jobs)), initializer=_init_worker,
-                  initargs=(log.getEffectiveLevel(), plugins)) as pool:
-        done = list(tqdm(pool.imap(_solve, [jobs[i] for i in order]), total=len(jobs), desc="gia jobs",
-                         disable=not progress, leave=False))
-        pool.close()
-        pool.join()
+def _run_jobs(jobs: list[tuple], workers: int, progress: bool, plugins: tuple[str, ...] = (),
+              backend: Backend = LOCAL) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Every job's result in job order; the biggest jobs go first so that the pool ends together."""
+    order = sorted(range(len(jobs)), key=lambda i: -len(jobs[i][2][1]) * jobs[i][2][0]["batch_size"])
+    done = backend.map(_solve, plugins, [jobs[i] for i in order], workers=workers, desc="gia jobs",
+                       progress=progress)
     out: list[Any] = [None] * len(jobs)
     for i, res in zip(order, done, strict=True):
         out[i] = res
@@ -211,7 +202,7 @@ def _run_jobs(jobs: list[tuple], workers: int, progress: bool,
 
 
 def run_gia(target: TrainedModel, recipe: Recipe, windows: WindowSet, train_idx: np.ndarray,
-            cfg: GiaRunConfig, *, progress: bool = False) -> GiaResult:
+            cfg: GiaRunConfig, *, progress: bool = False, backend: Backend = LOCAL) -> GiaResult:
     rng = np_rng(recipe.seed, "gia", "windows")
     head = cfg.headline_for(recipe.defense)
     names = cfg.attacks_for(recipe.defense)
@@ -252,7 +243,7 @@ def run_gia(target: TrainedModel, recipe: Recipe, windows: WindowSet, train_idx:
                 seeds = [derive(recipe.seed, "gia", name, ckpt, b, k) for k in range(n)]
                 jobs.append((name, cfg.attack_settings.get(name, {}), _pack(obs[:n]), seeds))
                 keys.append((name, ckpt, b))
-    results = _run_jobs(jobs, cfg.workers, progress, tuple(recipe.plugins))
+    results = _run_jobs(jobs, cfg.workers, progress, tuple(recipe.plugins), backend)
 
     numbers, per_window = {}, {}
     for (name, ckpt, b), (x_hat, y_hat) in zip(keys, results, strict=True):
@@ -273,7 +264,8 @@ def run_gia(target: TrainedModel, recipe: Recipe, windows: WindowSet, train_idx:
 
 def run_family(bank: Bank, cfg: GiaRunConfig) -> FamilyResult:
     """The family's entry point: every attack and setting at every checkpoint, the headline ('gia.best')."""
-    gia = run_gia(bank.target, bank.recipe, bank.windows, bank.train_idx, cfg, progress=bank.progress)
+    gia = run_gia(bank.target, bank.recipe, bank.windows, bank.train_idx, cfg, progress=bank.progress,
+                  backend=bank.backend)
     out = [Measure(schema.gia_component(a, ckpt, b), k, v) for (a, ckpt, b), nums in gia.numbers.items()
            for k, v in nums.items()]
     h = gia.headline

@@ -1,0 +1,98 @@
+"""What every backend shares: the task signature and the map that keeps results in item order.
+
+A task is a module-level function `task(context, item) -> result`. `context` is the large shared
+part (the windows, a recipe, the cache), sent once per worker process (local) or put once into the
+object store (Ray); `item` is the small per-task part (a model index, a job). Results come back
+unordered as they finish (`imap_unordered`, for progress and status lines) or in item order (`map`).
+"""
+from __future__ import annotations
+
+import abc
+import dataclasses
+import logging
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any, ClassVar
+
+import torch
+from tqdm import tqdm
+
+from core.config import Config, require
+
+Task = Callable[[Any, Any], Any]
+STATUS_LOGGER = "status"  # one-line phase status (the CLI shows it on stderr unless --quiet)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class BackendConfig(Config):
+    """backend: a key of core.backends.BACKENDS; ray_address: an existing Ray cluster to join (None:
+    start a local Ray); ray_cpus: CPUs of that local Ray (0: every core); task_cpus / task_gpus: what
+    one bank-model training or attack job asks Ray for; job_cpus: what a (defense, eps, seed) job
+    itself asks for (it mostly waits on its own tasks, and Ray lends its CPUs while it waits)."""
+
+    backend: str = "local"
+    ray_address: str | None = None
+    ray_cpus: int = 0
+    task_cpus: float = 1.0
+    task_gpus: float = 0.0
+    job_cpus: float = 1.0
+
+    def validate(self) -> None:
+        from core.backends import BACKENDS  # the registry imports this module
+
+        require(self.backend in BACKENDS, self, "backend", self.backend,
+                f"unknown backend; choose from {sorted(BACKENDS)}")
+        require(self.ray_cpus >= 0, self, "ray_cpus", self.ray_cpus, "must be >= 0 (0: every core)")
+        require(self.task_cpus > 0, self, "task_cpus", self.task_cpus, "must be > 0")
+        require(self.task_gpus >= 0, self, "task_gpus", self.task_gpus, "must be >= 0")
+        require(self.job_cpus > 0, self, "job_cpus", self.job_cpus, "must be > 0")
+        require(self.ray_address is None or self.backend == "ray", self, "ray_address", self.ray_address,
+                "only the ray backend joins a cluster; add --backend ray")
+
+
+def worker_setup(threads: int, levels: dict[str, int]) -> None:
+    """A worker process's torch threads and log levels, as the driver asked (spawned and Ray workers
+    start with neither)."""
+    torch.set_num_threads(max(1, int(threads)))
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=levels.get("", logging.WARNING), format="%(levelname)s %(name)s: %(message)s")
+    for name, level in levels.items():
+        logging.getLogger(name or None).setLevel(level)
+
+
+def log_levels() -> dict[str, int]:
+    """The driver's effective levels of the root and status loggers, for `worker_setup`."""
+    return {"": logging.getLogger().getEffectiveLevel(),
+            STATUS_LOGGER: logging.getLogger(STATUS_LOGGER).getEffectiveLevel()}
+
+
+class Backend(abc.ABC):
+    """Runs independent tasks. `remote` says whether tasks leave this process even with one worker
+    (then the caller sends every task to the backend instead of running small batches inline)."""
+
+    name: ClassVar[str]
+    remote: ClassVar[bool] = False
+
+    def __init__(self, cfg: BackendConfig) -> None:
+        self.cfg = cfg
+
+    @classmethod  # noqa: B027 -- optional hook: only a backend with a dependency overrides it
+    def check(cls) -> None:
+        """Raise InputError when this backend cannot run here (called before a run writes anything)."""
+
+    @abc.abstractmethod
+    def imap_unordered(self, task: Task, context: Any, items: Sequence[Any], *, workers: int,
+                       threads: int = 1, job: bool = False) -> Iterator[tuple[int, Any]]:
+        """(index, result) pairs as tasks finish. workers: the local process count; threads: torch
+        threads per task; job: a whole (defense, eps, seed) job (its own resource request)."""
+
+    def map(self, task: Task, context: Any, items: Sequence[Any], *, workers: int, threads: int = 1,
+            desc: str = "", progress: bool = False) -> list[Any]:
+        """Results in item order, with a progress bar over finished tasks."""
+        out: list[Any] = [None] * len(items)
+        done = self.imap_unordered(task, context, items, workers=workers, threads=threads)
+        for i, result in tqdm(done, total=len(items), desc=desc, disable=not progress, leave=False):
+            out[i] = result
+        return out
+
+    def close(self) -> None:  # noqa: B027 -- optional hook: only a backend that starts something overrides it
+        """Release what the backend started (a local Ray); the local backend holds nothing."""

@@ -1,0 +1,95 @@
+"""The Ray backend: tasks as Ray tasks on a local Ray or on an existing cluster (`--ray-address`).
+
+Without an address the first use starts a local Ray (`ray_cpus` CPUs, 0 for every core) and
+`close` stops it; with one it joins that cluster and leaves it running. The context is put into the
+object store once per map, and each task asks for `task_cpus` / `task_gpus` (a whole job for
+`job_cpus`); a job's own bank and attack tasks are nested Ray tasks, and Ray lends a job's CPUs to
+them while it waits. Workers must import this project: install it on every node, and keep the
+cache (`--cache`) on a path every node sees, so that a re-run after a crash or Ctrl-C retrains
+nothing that finished. Leaving the iteration early cancels the pending tasks and their children.
+"""
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+from core.backends.base import Backend, Task, log_levels, worker_setup
+from core.errors import InputError
+
+log = logging.getLogger(__name__)
+ROOT = Path(__file__).resolve().parents[2]  # this checkout: a local Ray's workers import the driver's code
+
+
+def _ray_call(task: Task, context: Any, item: Any, threads: int, levels: dict[str, int]) -> Any:
+    worker_setup(threads, levels)
+    return task(context, item)
+
+
+def _import_ray() -> Any:
+    try:
+        import ray
+    except ImportError as exc:
+        raise InputError("--backend ray: Ray is not installed; install the extra with pip install -e '.[ray]'") from exc
+    return ray
+
+
+class RayBackend(Backend):
+    name = "ray"
+    remote = True
+
+    def __init__(self, cfg: Any) -> None:
+        super().__init__(cfg)
+        self._started = False
+
+    @classmethod
+    def check(cls) -> None:
+        _import_ray()
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"cfg": self.cfg, "_started": False}  # a copy inside a task never shuts Ray down
+
+    def _ray(self) -> Any:
+        ray = _import_ray()
+        if not ray.is_initialized():
+            local = self.cfg.ray_address is None
+            env = {"env_vars": {"PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}}
+            try:
+                ray.init(address=self.cfg.ray_address, num_cpus=(self.cfg.ray_cpus or None) if local else None,
+                         runtime_env=env if local else None, include_dashboard=False,
+                         logging_level=logging.WARNING)
+            except ConnectionError as exc:
+                raise InputError(f"--ray-address {self.cfg.ray_address}: cannot join that Ray cluster ({exc})") from exc
+            self._started = local
+            log.info("ray: %s, resources %s", "started locally" if local else f"joined {self.cfg.ray_address}",
+                     ray.cluster_resources())
+        return ray
+
+    def imap_unordered(self, task: Task, context: Any, items: Sequence[Any], *, workers: int,
+                       threads: int = 1, job: bool = False) -> Iterator[tuple[int, Any]]:
+        if not items:
+            return
+        ray = self._ray()
+        cpus = self.cfg.job_cpus if job else self.cfg.task_cpus
+        call = ray.remote(_ray_call).options(num_cpus=cpus, num_gpus=0 if job else self.cfg.task_gpus,
+                                             max_retries=0)
+        ref = ray.put(context)  # once per map: tasks receive the object, not a copy per task
+        levels = log_levels()
+        index = {call.remote(task, ref, item, threads, levels): i for i, item in enumerate(items)}
+        pending = list(index)
+        try:
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                for r in done:
+                    yield index[r], ray.get(r)
+        except BaseException:  # Ctrl-C, an error, or the caller stopped early: stop the rest
+            for r in pending:
+                ray.cancel(r, force=True, recursive=True)
+            raise
+
+    def close(self) -> None:
+        if self._started:
+            _import_ray().shutdown()
+            self._started = False

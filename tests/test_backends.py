@@ -1,0 +1,169 @@
+"""Backends (core/backends) and the device flag (core/device.py): results do not depend on where
+tasks run, an absent GPU is bad input, and a CPU run keeps the cache keys it had before devices."""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+import run_audit
+from attacks.bank import Recipe
+from core.backends import BACKENDS, BackendConfig, build_backend
+from core.device import DeviceError, resolve_device, valid_spec
+from core.errors import ConfigError, TrainingDiverged
+from pipeline.config import AuditConfig, RunConfig, job_key
+from targets.model import ModelConfig
+from targets.train import TrainConfig
+
+
+def _task(context: int, item: int) -> tuple[int, int]:
+    """A backend task: module level, so spawned and Ray workers can import it."""
+    if item < 0:
+        raise TrainingDiverged(f"item {item}")
+    return context * item, os.getpid()
+
+
+def _sleep_then_touch(context: str, seconds: float) -> float:
+    time.sleep(seconds)
+    Path(context, f"{seconds}").touch()
+    return seconds
+
+
+def test_backend_config_names_the_bad_value() -> None:
+    with pytest.raises(ConfigError, match="BackendConfig.backend='slurm'"):
+        BackendConfig(backend="slurm")
+    with pytest.raises(ConfigError, match="ray_address.*--backend ray"):
+        BackendConfig(ray_address="10.0.0.1:6379")
+    with pytest.raises(ConfigError, match="task_cpus"):
+        BackendConfig(task_cpus=0)
+    assert set(BACKENDS) == {"local", "ray"}
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_local_map_keeps_item_order(workers: int) -> None:
+    backend = build_backend(BackendConfig())
+    out = backend.map(_task, 3, [5, 1, 4, 2], workers=workers)
+    assert [v for v, _ in out] == [15, 3, 12, 6]
+    pids = {p for _, p in out}
+    assert (pids == {os.getpid()}) == (workers == 1)  # inline with one worker, spawned processes otherwise
+    with pytest.raises(TrainingDiverged, match="item -1"):
+        backend.map(_task, 3, [1, -1], workers=workers)
+
+
+def test_ray_backend_without_ray_exits_2_writing_nothing(tmp_path: Path, capsys, monkeypatch) -> None:
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if the extra were not installed
+    out = tmp_path / "run"
+    code = run_audit.main(["--profile", "smoke", "--quiet", "--backend", "ray", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and "Ray is not installed" in err and "pip install -e '.[ray]'" in err
+    assert not out.exists()
+
+
+def test_device_spelling_and_resolution() -> None:
+    assert all(valid_spec(s) for s in ("auto", "cpu", "cuda", "cuda:3"))
+    assert not any(valid_spec(s) for s in ("gpu", "cuda:", "CPU", "cuda:x"))
+    assert resolve_device("cpu") == "cpu"
+    assert resolve_device("auto") == ("cuda:0" if torch.cuda.is_available() else "cpu")
+    with pytest.raises(DeviceError, match="expected auto, cpu, cuda or cuda:N"):
+        resolve_device("tpu")
+    with pytest.raises(ConfigError, match="RunConfig.device='gpu'"):
+        RunConfig(device="gpu")
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+def test_cuda_asked_for_and_absent_exits_2_writing_nothing(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "run"
+    code = run_audit.main(["--profile", "smoke", "--quiet", "--device", "cuda", "--out", str(out),
+                           "--cache", str(tmp_path / "cache")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.startswith("error: --device cuda: this machine has no usable CUDA device")
+    assert not out.exists() and not (tmp_path / "cache").exists()
+
+
+def test_cpu_keeps_the_keys_and_another_device_changes_them() -> None:
+    cfg = AuditConfig()
+    on_gpu = AuditConfig(run=RunConfig(device="cuda:1"))
+    assert job_key(cfg, "dpsgd", 1.0, 0) != job_key(on_gpu, "dpsgd", 1.0, 0)
+    assert job_key(on_gpu, "dpsgd", 1.0, 0) == job_key(AuditConfig(run=RunConfig(device="cuda")), "dpsgd", 1.0, 0)
+    # where jobs run is not what they compute
+    on_ray = AuditConfig(compute=BackendConfig(backend="ray", ray_address="auto"))
+    assert job_key(on_ray, "dpsgd", 1.0, 0) == job_key(cfg, "dpsgd", 1.0, 0)
+    recipe = Recipe(model_cfg=ModelConfig(), train_cfg=TrainConfig(), defense="dpsgd", defense_settings={},
+                    eps=1.0, delta=1e-5, seed=0)
+    assert recipe.key() == Recipe(**{**recipe.__dict__, "device": "cpu"}).key()
+    assert recipe.key() != Recipe(**{**recipe.__dict__, "device": "cuda:0"}).key()
+
+
+def test_device_is_written_resolved_into_config_json(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    assert run_audit.main(["--profile", "smoke", "--quiet", "--device", "auto", "--defense", "none",
+                           "--attacks", "audit", "--shadows", "2", "--set", "audit.onerun_canaries=0",
+                           "--out", str(out), "--cache", str(tmp_path / "cache")]) == 0
+    run = json.loads((out / "config.json").read_text())["run"]
+    assert run["device"] == resolve_device("auto")
+
+
+HERE = Path(__file__).resolve().parent  # Ray workers import the project and this module
+ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install -e '.[ray]')")
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING",
+             runtime_env={"env_vars": {"PYTHONPATH": os.pathsep.join([str(HERE.parent), str(HERE)])}})
+    yield
+    ray.shutdown()
+
+
+def test_ray_map_keeps_item_order_and_the_error_type(local_ray) -> None:
+    backend = build_backend(BackendConfig(backend="ray"))
+    out = backend.map(_task, 3, [5, 1, 4, 2], workers=1)
+    assert [v for v, _ in out] == [15, 3, 12, 6]
+    assert os.getpid() not in {p for _, p in out}  # Ray workers, not this process
+    with pytest.raises(TrainingDiverged, match="item -1"):  # a task's error keeps its type through Ray
+        backend.map(_task, 3, [1, -1], workers=1)
+    backend.close()  # joined, not started: the fixture's Ray keeps running
+    assert ray.is_initialized()
+
+
+def test_ray_cancels_pending_tasks_when_the_caller_stops(local_ray, tmp_path: Path) -> None:
+    """What Ctrl-C does: the interrupt leaves the iteration, and the tasks still pending are cancelled."""
+    backend = build_backend(BackendConfig(backend="ray"))
+    done = backend.imap_unordered(_sleep_then_touch, str(tmp_path), [0.0, 4.0], workers=1)
+    assert next(done) == (0, 0.0)
+    done.close()  # as KeyboardInterrupt inside the loop would
+    time.sleep(6.0)
+    assert (tmp_path / "0.0").exists() and not (tmp_path / "4.0").exists()
+
+
+def _table(out: Path) -> list[dict]:
+    with open(out / "table.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    for r in rows:
+        r.pop("wall_s")
+    return rows
+
+
+def test_smoke_table_is_the_same_under_ray_and_local(tmp_path: Path, local_ray) -> None:
+    """Two jobs as Ray tasks, their bank trainings and GIA jobs as nested tasks, on a 2-CPU local Ray."""
+    # GIA and the step audit need no shadow models (MIA's signals use the same prediction code as utility)
+    args = ["--profile", "smoke", "--quiet", "--defense", "none,dpsgd", "--eps", "1", "--shadows", "3",
+            "--attacks", "gia,audit", "--set", "audit.onerun_canaries=0", "--set", "gia.n_windows=2",
+            "--set", "gia.multi_batch_size=0", "--set", "gia.n_detail=2", "--set", "audit.step.n_trials=20000",
+            "--set", "audit.step.pilot_trials=4000"]
+    assert run_audit.main([*args, "--out", str(tmp_path / "local"), "--cache", str(tmp_path / "c1")]) == 0
+    # a Ray job's own phases get the local run's thread count, so float reductions run in the same order
+    assert run_audit.main([*args, "--backend", "ray", "--set", f"compute.job_cpus={torch.get_num_threads()}",
+                           "--out", str(tmp_path / "ray"), "--cache", str(tmp_path / "c2")]) == 0
+    local, on_ray = _table(tmp_path / "local"), _table(tmp_path / "ray")
+    assert [r["defense"] for r in on_ray] == ["none", "dpsgd"]
+    assert on_ray == local
+    cfg = json.loads((tmp_path / "ray" / "config.json").read_text())
+    assert cfg["compute"]["backend"] == "ray"
+    assert len(list((tmp_path / "c2" / "model").glob("*.pt"))) == 6  # every model trained by Ray tasks
