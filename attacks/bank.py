@@ -30,9 +30,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from core.backends import Backend, BackendConfig, build_backend
+from core.backends import LOCAL, Backend
 from core.cache import Cache, content_key
 from core.config import Config, require
+from core.device import device_kind
 from core.results import Measure
 from core.seeds import derive
 from defenses import Defense, TrainingPlan, build_defense, file_digest, load_plugins
@@ -43,7 +44,6 @@ from targets.model import ModelConfig
 from targets.train import TrainConfig, TrainedModel, rotated_predict, train_model
 
 log = logging.getLogger(__name__)
-LOCAL = build_backend(BackendConfig())  # the default: this machine's processes
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -77,7 +77,7 @@ class Recipe:
                    "defense": self.defense, "settings": self.defense_settings, "eps": self.eps,
                    "delta": self.delta, "seed": self.seed}
         if self.device != "cpu":  # CPU keys stay those of runs before the device existed
-            payload["device"] = self.device.split(":")[0]
+            payload["device"] = device_kind(self.device)
         if self.plugins:  # the plug-ins' content, so an edited file never reuses stale results
             payload["plugins"] = sorted(file_digest(p) for p in self.plugins)
         return content_key(payload)
@@ -111,7 +111,7 @@ def _train_task(context: tuple, i: int) -> int:
 
 def train_bank(recipe: Recipe, windows: WindowSet, splits: Splits, val_idx: np.ndarray, *,
                cfg: BankConfig, cache: Cache, progress: bool = False,
-               backend: Backend | None = None) -> list[TrainedModel]:
+               backend: Backend = LOCAL) -> list[TrainedModel]:
     """Train (or load) models 0..K-1; model i trains on the windows of `splits.members(i)`.
 
     Missing models train as backend tasks (local: `cfg.workers` processes, one thread each; Ray:
@@ -119,7 +119,6 @@ def train_bank(recipe: Recipe, windows: WindowSet, splits: Splits, val_idx: np.n
     k = splits.keep.shape[0]
     if k != cfg.n_models:
         raise ValueError(f"splits hold {k} models, BankConfig.n_models={cfg.n_models}")
-    backend = backend or LOCAL
     with tempfile.TemporaryDirectory(prefix="bank-") as tmp:
         work_cache = cache if cache.root is not None else Cache(tmp)
         have = [_train_one(recipe, windows, splits, val_idx, i, work_cache, False, cached_only=True)

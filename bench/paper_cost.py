@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -30,22 +29,23 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench.step_time import time_steps  # noqa: E402
 from core.seeds import np_rng  # noqa: E402
 from defenses import BUILTIN  # noqa: E402
-from pipeline.config import AuditConfig, jobs, load_profile  # noqa: E402
-from targets.data.recording import WINDOW  # noqa: E402
+from pipeline.config import AuditConfig, load_profile  # noqa: E402
 from targets.data.splits import make_splits  # noqa: E402
+from targets.data.windows import window_starts  # noqa: E402
 from targets.grads import per_example_loss  # noqa: E402
 from targets.model import build_model, count_parameters  # noqa: E402
+from targets.train import make_plan  # noqa: E402
 
 
 def plan_of(cfg: AuditConfig) -> dict[str, float]:
     """Windows and steps of the profile's target, from its recordings' lengths (no data generated)."""
     syn = cfg.data.synthetic
     n_rec = syn.n_subjects * syn.recordings_per_subject
-    per_rec = len(range(0, int(syn.duration_s * 200) - WINDOW, cfg.data.stride))  # 200 Hz (targets/data/windows.py)
+    per_rec = len(window_starts(int(syn.duration_s * 200), cfg.data.stride))  # 200 Hz
     subjects = [type("R", (), {"subject": f"s{i // syn.recordings_per_subject}"})() for i in range(n_rec)]
     splits = make_splits(subjects, n_models=cfg.bank.n_models, cfg=cfg.split, rng=np_rng(cfg.run.seed, "splits"))
     n_train = len(splits.members(0)) * per_rec
-    steps = cfg.train.epochs * math.ceil(n_train / cfg.train.batch_size)
+    steps = make_plan(cfg.train, n_train=n_train, eps=None, delta=cfg.run.delta).steps
     return {"recordings": n_rec, "windows_per_recording": per_rec, "train_windows": n_train, "steps": steps}
 
 
@@ -83,13 +83,12 @@ def main() -> int:
         gpu_s = flops * (cpu[n] / base) / (args.gpu_tflops * 1e12) * plan["steps"] * models_per_row
         rows[n] = {"cpu_s_per_step": cpu[n], "ratio_to_none": cpu[n] / base, "cpu_hours_per_row": train_s / 3600,
                    "gpu_hours_per_row_est": gpu_s / 3600}
-    n_rows = len(jobs(cfg)) if set(names) == set(cfg.run.defenses) else len(names)
     total_cpu = float(np.sum([r["cpu_hours_per_row"] for r in rows.values()]))
     total_gpu = float(np.sum([r["gpu_hours_per_row_est"] for r in rows.values()]))
     out = {"model": cfg.model.variant, "n_params": count_parameters(build_model(cfg.model, generator=gen)),
            "batch": cfg.train.batch_size, "measured_batch": args.batch, "threads": torch.get_num_threads(),
            "plan": plan, "models_per_row": models_per_row, "flops_per_step": flops, "gpu_tflops": args.gpu_tflops,
-           "rows": rows, "table_rows": n_rows, "table_cpu_hours": total_cpu, "table_gpu_hours_est": total_gpu}
+           "rows": rows, "table_cpu_hours": total_cpu, "table_gpu_hours_est": total_gpu}
     if args.json:
         print(json.dumps(out, indent=1))
         return 0

@@ -44,6 +44,11 @@ def resolve_device(spec: str) -> str:
     return f"cuda:{index}"
 
 
+def device_kind(spec: str) -> str:
+    """What a cache key records of a device: its kind ("cpu", "cuda"); two GPUs of one kind compute alike."""
+    return spec.split(":")[0]
+
+
 def model_device(module: torch.nn.Module) -> torch.device:
     """Where a model's parameters live (attacks follow the model they are given)."""
     for p in module.parameters():

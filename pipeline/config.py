@@ -24,7 +24,7 @@ from attacks.tra.game import TraConfig
 from core.backends import BackendConfig
 from core.cache import content_key
 from core.config import Config, require
-from core.device import valid_spec
+from core.device import device_kind, valid_spec
 from core.errors import ConfigError
 from defenses import DEFENSES, file_digest, load_plugins
 from targets.data.sources import DataConfig
@@ -119,7 +119,7 @@ def job_key(cfg: AuditConfig, name: str, eps: float | None, seed: int) -> str:
     dropped = ("defenses", "eps", "seeds", "seed", "plugins") + (("device",) if cfg.run.device == "cpu" else ())
     d["run"] = {k: v for k, v in d["run"].items() if k not in dropped}  # a CPU job keeps its pre-device key
     if "device" in d["run"]:
-        d["run"]["device"] = cfg.run.device.split(":")[0]  # cuda:0 and cuda:1 compute alike
+        d["run"]["device"] = device_kind(cfg.run.device)  # cuda:0 and cuda:1 compute alike
     d["run"]["plugin_files"] = sorted(file_digest(p) for p in cfg.run.plugins)  # their content, not their paths
     d["defense_settings"] = cfg.defense_config(name).to_dict()
     return content_key([d, name, eps, seed])

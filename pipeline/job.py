@@ -13,10 +13,10 @@ from typing import Any
 
 import numpy as np
 
-from attacks.bank import LOCAL, Bank, Recipe, train_bank
+from attacks.bank import Bank, Recipe, train_bank
 from core import schema
 from core.arrays import pack, unpack
-from core.backends import STATUS_LOGGER, Backend
+from core.backends import LOCAL, STATUS_LOGGER, Backend
 from core.cache import Cache
 from core.results import Measure, Row
 from core.seeds import np_rng

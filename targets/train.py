@@ -24,7 +24,7 @@ from tqdm.auto import tqdm
 
 from core.cache import Cache, content_key
 from core.config import Config, require
-from core.device import model_device
+from core.device import device_kind, model_device
 from core.errors import TrainingDiverged
 from core.seeds import torch_gen
 from defenses import plugin_digest
@@ -217,7 +217,7 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
         "members": content_key(np.sort(train_idx).tolist()), "seed": seed,
         **({"plugin": code} if (code := plugin_digest(type(defense))) else {}),
         **({"probe": probe.key()} if probe is not None else {}),
-        **({"device": torch.device(device).type} if device != "cpu" else {}),
+        **({"device": device_kind(device)} if device != "cpu" else {}),
     })
     cached = cache.load_state("model", key)
     if cached is not None:

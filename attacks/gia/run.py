@@ -26,13 +26,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from attacks.bank import LOCAL, Bank, FamilyResult, Recipe
+from attacks.bank import Bank, FamilyResult, Recipe
 from attacks.gia.base import Observation, observe
 from attacks.gia.evaluate import Reference, score_setting, summarize
 from attacks.gia.metrics import chance_rs
 from attacks.gia.registry import GIA_ATTACKS
 from core import schema
-from core.backends import Backend
+from core.backends import LOCAL, Backend
 from core.config import Config, require
 from core.results import Measure
 from core.seeds import derive, np_rng, torch_gen

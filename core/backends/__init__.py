@@ -10,9 +10,12 @@ from core.backends.ray import RayBackend
 
 BACKENDS: dict[str, type[Backend]] = {cls.name: cls for cls in (LocalBackend, RayBackend)}
 
-__all__ = ["BACKENDS", "STATUS_LOGGER", "Backend", "BackendConfig", "Task", "build_backend"]
+__all__ = ["BACKENDS", "LOCAL", "STATUS_LOGGER", "Backend", "BackendConfig", "Task", "build_backend"]
 
 
 def build_backend(cfg: BackendConfig) -> Backend:
     """The backend of a validated config (its name is a registry key)."""
     return BACKENDS[cfg.backend](cfg)
+
+
+LOCAL = build_backend(BackendConfig())  # the default everywhere: this machine's processes
