@@ -6,7 +6,7 @@
 The model and batch size are the `default` profile's (or --profile). Each round times every
 defense's steps back to back in a shuffled order, and the reported ratio is the median over rounds
 of (defense time / none time), which cancels slow drifts of a shared machine. Targets (docs/architecture.md
-section 5): dpsgd and adaclip <= 2.0, gani and directional <= 1.3.
+section 5): dpsgd <= 1.5, adaclip <= 2.0, gani and directional <= 1.3.
 """
 from __future__ import annotations
 
@@ -21,12 +21,13 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from core.allocator import keep_freed_memory  # noqa: E402
 from defenses import DEFENSES, TrainingPlan, build_defense  # noqa: E402
 from pipeline.config import AuditConfig, load_profile  # noqa: E402
 from targets.model import build_model, count_parameters  # noqa: E402
 from targets.train import train_step  # noqa: E402
 
-TARGETS = {"dpsgd": 2.0, "adaclip": 2.0, "gani": 1.3, "directional": 1.3}
+TARGETS = {"dpsgd": 1.5, "adaclip": 2.0, "gani": 1.3, "directional": 1.3}
 
 
 def time_steps(cfg: AuditConfig, name: str, x: torch.Tensor, y: torch.Tensor, steps: int) -> float:
@@ -50,7 +51,10 @@ def main() -> int:
     p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--steps", type=int, default=5)
     p.add_argument("--json", action="store_true")
+    p.add_argument("--system-malloc", action="store_true",
+                   help="leave glibc's allocator as it is (the CLI tunes it: core/allocator.py)")
     args = p.parse_args()
+    tuned = False if args.system_malloc else keep_freed_memory()
     cfg = AuditConfig.from_dict(load_profile(args.profile))
     gen = torch.Generator().manual_seed(1)
     b = cfg.train.batch_size
@@ -71,7 +75,8 @@ def main() -> int:
         return 0
     n_params = count_parameters(build_model(cfg.model, generator=torch.Generator()))
     print(f"model {cfg.model.variant} ({n_params} parameters), batch {b}, torch threads "
-          f"{torch.get_num_threads()}, {args.rounds} rounds x {args.steps} steps")
+          f"{torch.get_num_threads()}, {args.rounds} rounds x {args.steps} steps, "
+          f"allocator {'tuned' if tuned else 'as the system has it'}")
     print(f"{'defense':<12} {'ms/step':>8} {'ratio':>6} {'target':>7}")
     for n in names:
         ms = 1e3 * statistics.median(seconds[n])

@@ -15,7 +15,7 @@ Departures / choices:
 - `sampler="shuffle"` (fixed-size shuffled batches) is offered for comparison only: the accountant
   assumes Poisson subsampling, which shuffling does not satisfy, so the guarantee then becomes
   "claimed (unproven)" with a note saying so -- it is never reported as proven.
-- Noise is drawn per tensor in the order of the gradient dict, from the passed generator.
+- Noise is one draw of all coordinates from the passed generator, split over the tensors in dict order.
 """
 from __future__ import annotations
 

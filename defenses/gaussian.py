@@ -48,16 +48,24 @@ def clip_factors(norms: torch.Tensor, clip: float) -> torch.Tensor:
 
 def weighted_sum(grads: Grads, factors: torch.Tensor) -> Grads:
     """sum_i factors_i * g_i per tensor: (B, *shape) -> shape."""
-    return {name: torch.tensordot(factors.to(g.dtype), g, dims=1) for name, g in grads.items()}
+    out: Grads = {}
+    for name, g in grads.items():
+        batch = g.shape[0]
+        f = factors.to(g.dtype)
+        out[name] = (f @ flat_per_sample(g, batch)).view(g.shape[1:])  # (B,) @ (B, d_p) -> (d_p,) -> shape
+    return out
 
 
 def add_noise(sums: Grads, std: float, generator: torch.Generator) -> Grads:
-    """sums + N(0, std^2 I), drawn tensor by tensor in dict order."""
-    out: Grads = {}
-    for name, s in sums.items():
-        z = torch.randn(s.shape, generator=generator, dtype=s.dtype, device=generator.device)
-        out[name] = s + std * z.to(s.device)
-    return out
+    """sums + N(0, std^2 I): one draw of all coordinates, split over the tensors in dict order
+    (one call instead of one per tensor: the per-call overhead was a sixth of a DP-SGD release)."""
+    if not sums:
+        return {}
+    ref = next(iter(sums.values()))
+    sizes = [s.numel() for s in sums.values()]
+    z = torch.randn(sum(sizes), generator=generator, dtype=ref.dtype, device=generator.device).to(ref.device)
+    noise = [c.view(s.shape) for c, s in zip(torch.split(z, sizes), sums.values(), strict=True)]  # (d,) -> shapes
+    return dict(zip(sums, torch._foreach_add(list(sums.values()), noise, alpha=std), strict=True))
 
 
 def clipped_release(grads: Grads, clip: float, sigma: float, b_exp: int, who: str,
@@ -66,7 +74,7 @@ def clipped_release(grads: Grads, clip: float, sigma: float, b_exp: int, who: st
     batch = per_sample_batch(grads, who)
     factors = clip_factors(per_sample_norms(grads, batch), clip)  # (B,)
     noised = add_noise(weighted_sum(grads, factors), sigma * clip, generator)
-    return {name: s / b_exp for name, s in noised.items()}
+    return dict(zip(noised, torch._foreach_div(list(noised.values()), float(b_exp)), strict=True))
 
 
 def clipped_sum_at(grads: Grads, clip: float, param: str, index: int, who: str) -> float:

@@ -3,15 +3,19 @@
 Loss (ConvXformer paper, Section V-C): MSE plus the "differential loss" E|v_hat - v|, both averaged
 over the two velocity components; `per_example_loss` keeps the batch axis so that per-sample
 gradients, MIA signals and the mean training loss all use one definition.
-Per-sample gradients use `torch.func` (functional_call + vmap + grad): each example runs as a batch
-of one with its own DropPath draws, which is exact for per-sample norms (BatchNorm is refused by
-the defenses that need this path).
+Per-sample gradients come from one batched pass with the book-keeping rules of targets/persample.py
+(activations times output gradients). A model with a module those rules do not know falls back to
+`torch.func` (functional_call + vmap + grad), where each example runs as a batch of one with its own
+DropPath draws; `per_sample_gradients_vmap` is that path, and the tests' reference. Both are exact
+for models whose examples do not interact (BatchNorm is refused by the defenses that need them).
 """
 from __future__ import annotations
 
 import torch
 from torch import nn
 from torch.func import functional_call, grad, vmap
+
+from targets.persample import hooked_per_sample_gradients
 
 Grads = dict[str, torch.Tensor]
 
@@ -34,7 +38,18 @@ def batch_gradient(model: nn.Module, x: torch.Tensor, y: torch.Tensor,
 
 def per_sample_gradients(model: nn.Module, x: torch.Tensor, y: torch.Tensor,
                          drop_u: torch.Tensor | None) -> tuple[torch.Tensor, Grads]:
-    """Per-example losses (B,) and per-example gradients {name: (B, *shape)}."""
+    """Per-example losses (B,) and per-example gradients {name: (B, *shape)}: one batched pass when
+    every parameter-owning module has a book-keeping rule, else the vmap path."""
+    if x.shape[0] > 0:
+        hooked = hooked_per_sample_gradients(model, x, lambda xb: per_example_loss(model(xb, drop_u), y))
+        if hooked is not None:
+            return hooked
+    return per_sample_gradients_vmap(model, x, y, drop_u)
+
+
+def per_sample_gradients_vmap(model: nn.Module, x: torch.Tensor, y: torch.Tensor,
+                              drop_u: torch.Tensor | None) -> tuple[torch.Tensor, Grads]:
+    """Per-example losses (B,) and gradients {name: (B, *shape)} by torch.func: a batch of one per example."""
     params = {n: p.detach() for n, p in model.named_parameters() if p.requires_grad}
     buffers = {n: b.detach() for n, b in model.named_buffers()}
     if x.shape[0] == 0:

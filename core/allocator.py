@@ -1,0 +1,43 @@
+"""Keep freed memory in the process instead of handing it back to the OS after every step.
+
+A training step of a per-sample-gradient defense creates and frees tens of megabytes of per-example
+tensors ((B, *shape) for every parameter: 64 x 1.7e5 floats for `pico`). glibc's malloc serves
+blocks above its mmap threshold with fresh mappings and trims freed heap tops, so each step pays a
+page fault for every 4 KiB it touches again; on the 2-core reference machine that was a third of a
+DP-SGD step (bench/step_time.py, docs/architecture.md section 5). Raising the mmap threshold to
+its ceiling and the trim threshold well above one step's working set makes the allocator reuse the
+same pages. Numbers are unchanged: only where memory comes from moves.
+
+Called once per process by the entry points (the CLI, the backends' workers, the benches); a no-op
+where the C library is not glibc.
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import logging
+
+log = logging.getLogger(__name__)
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3  # <malloc.h>
+MMAP_THRESHOLD = 32 * 2**20  # glibc's ceiling for M_MMAP_THRESHOLD on 64-bit systems
+TRIM_THRESHOLD = 1 * 2**30
+TOP_PAD = 64 * 2**20
+_done = False
+
+
+def keep_freed_memory() -> bool:
+    """Tune glibc's malloc as above (once per process); False where that is not possible."""
+    global _done
+    if _done:
+        return True
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError, TypeError):
+        log.debug("no glibc mallopt here (%s); the allocator is left as it is", name)
+        return False
+    ok = all(mallopt(opt, val) == 1 for opt, val in (
+        (_M_MMAP_THRESHOLD, MMAP_THRESHOLD), (_M_TRIM_THRESHOLD, TRIM_THRESHOLD), (_M_TOP_PAD, TOP_PAD)))
+    _done = ok
+    return ok
