@@ -75,7 +75,7 @@ class Gani(LowRankDefense):
     def thresholds(self, grads: Grads) -> list[float]:
         cfg: GaniConfig = self.config
         g, lam0 = cfg.gamma, cfg.lambda0
-        norms = torch.stack([t.detach().norm() for t in grads.values()]).tolist()  # P x () -> (P,)
+        norms = torch.stack(torch._foreach_norm([t.detach() for t in grads.values()])).tolist()  # P x () -> (P,)
         if cfg.norm == "tensor":
             for name, nrm in zip(grads, norms, strict=True):
                 self.lam[name] = g * self.lam.get(name, lam0) + (1 - g) * nrm

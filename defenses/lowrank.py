@@ -10,8 +10,9 @@ subclass (adaptive EMA for gani, fixed C for directional) and weights w (eq. 6 o
     xi ~ N(0, (sigma lambda_p)^2), k x k        Algorithm 1 ("N(0, sigma lambda)", read as the std)
     Sigma_n = xi (.) w, w broadcast over columns (row i scaled by w_i)
     released = U_k (diag(S~) + Sigma_n) V_k^T   eqs. 5 and 7
-Tensors whose matricized shapes agree are stacked into one batched SVD (the step-time bar of
-docs/architecture.md section 5); the result equals the per-tensor loop of Algorithm 1 (tests/test_gani.py).
+Tensors whose matricized shapes agree are stacked into one batched SVD, and tensors of one row
+(biases, norms' scales) take the rank-1 closed form of that SVD, all in one pass (the step-time bar
+of docs/architecture.md section 5); the result equals the per-tensor loop of Algorithm 1 (tests/test_gani.py).
 
 Ambiguities and the choices made (each switchable in `LowRankConfig`):
 - Shape of Sigma_n: Algorithm 1 draws xi in R^{k x k}, so `noise_shape="full"` (default) gives a
@@ -151,7 +152,8 @@ class LowRankDefense(Defense):
         ranks = {name: min(cfg.rank, *shapes[name]) for name in names}
         groups: dict[tuple[int, int], list[str]] = {}
         for name in names:
-            groups.setdefault(shapes[name], []).append(name)
+            if shapes[name][0] > 1:  # 0-D and 1-D tensors (one row) take the closed form of _release_rows
+                groups.setdefault(shapes[name], []).append(name)
 
         factors = {}
         for (m, n), members in groups.items():
@@ -165,14 +167,15 @@ class LowRankDefense(Defense):
         z = torch.randn(sum(per_tensor), generator=generator, dtype=ref.dtype, device=generator.device)
         z_of = dict(zip(names, torch.split(z.to(ref.device), per_tensor), strict=True))
 
-        out: Grads = {}
+        rows = [p for p in names if shapes[p][0] == 1]
+        out: Grads = self._release_rows(grads, rows, lam, z_of) if rows else {}
         for (m, n), members in groups.items():
             u, s, vh = factors[(m, n)]  # (G, m, k), (G, k), (G, k, n)
             k = s.shape[-1]
             lam_g = torch.tensor([lam[p] for p in members], dtype=s.dtype, device=s.device)  # (G,)
             s_clip = torch.minimum(s, lam_g[:, None])  # eq. 3: (G, k)
             w = self.weights(s, s_clip)  # (G, k)
-            scale = self.sigma * lam_g if cfg.xi_scale == "std" else (self.sigma * lam_g).sqrt()  # (G,)
+            scale = self._noise_scale(lam_g)  # (G,)
             if cfg.noise_shape == "full":
                 xi = torch.stack([z_of[p].reshape(k, k) for p in members])  # G x (k*k,) -> (G, k, k)
                 sigma_n = xi * scale[:, None, None] * w[:, :, None]  # row i scaled by w_i: (G, k, k)
@@ -184,6 +187,30 @@ class LowRankDefense(Defense):
             for i, p in enumerate(members):
                 out[p] = released[i].reshape(grads[p].shape)  # (m, n) -> parameter shape
         return {p: out[p] for p in names}
+
+    def _noise_scale(self, lam: torch.Tensor) -> torch.Tensor:
+        """The std factor of xi per tensor, sigma lambda ("std") or sqrt(sigma lambda) ("variance")."""
+        return self.sigma * lam if self.config.xi_scale == "std" else (self.sigma * lam).sqrt()
+
+    def _release_rows(self, grads: Grads, rows: list[str], lam: dict[str, float], z_of: Grads) -> Grads:
+        """The mechanism on tensors that matricize to one row g (1 x n), all at once: their SVD is
+        u = 1, s = ||g||, v = g / ||g|| (rank 1), so the release is (min(s, lambda) + xi w) g / ||g||
+        with w the subclass's weight of a single direction. A zero row has no direction; the SVD
+        returns an arbitrary unit vector, and this takes the first coordinate's."""
+        vals = [grads[p] for p in rows]
+        s = torch.stack(torch._foreach_norm(vals))  # P_r x () -> (P_r,)
+        lam_r = torch.tensor([lam[p] for p in rows], dtype=s.dtype, device=s.device)  # (P_r,)
+        s_clip = torch.minimum(s, lam_r)  # eq. 3
+        w = self.weights(s[:, None], s_clip[:, None])[:, 0]  # (P_r, 1) -> (P_r,)
+        xi = torch.cat([z_of[p] for p in rows])  # P_r x (1,) -> (P_r,)
+        coef = s_clip + xi * self._noise_scale(lam_r) * w  # (P_r,): the released singular value
+        safe = torch.where(s > 0, s, torch.ones_like(s))
+        out = dict(zip(rows, torch._foreach_mul(vals, (coef / safe).tolist()), strict=True))
+        for i in torch.nonzero(s == 0).flatten().tolist():
+            first = torch.zeros_like(vals[i]).reshape(-1)  # (n,)
+            first[0] = coef[i]
+            out[rows[i]] = first.reshape(vals[i].shape)
+        return out
 
     def release_samples(self, grads: Grads, param: str, index: int, n: int, *,
                         generator: torch.Generator) -> np.ndarray:
