@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from core.allocator import keep_freed_memory
+from core.tuning import tune_process
 from core.backends import BACKENDS, STATUS_LOGGER
 from core.cache import Cache
 from core.errors import ConfigError, InputError, TrainingDiverged
@@ -167,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     show_status(not args.quiet)
-    keep_freed_memory()  # per-step tensors reuse their pages (core/allocator.py)
+    tune_process()  # numpy BLAS on one thread, malloc keeps its pages (core/tuning.py)
     progress = not args.quiet and sys.stderr.isatty()
     try:
         if args.report_only is not None:

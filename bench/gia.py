@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from attacks.gia.base import observe  # noqa: E402
 from attacks.gia.invertgrad import InvertGrad, InvertGradConfig  # noqa: E402
 from attacks.gia.run import _pack, _run_jobs  # noqa: E402
-from core.allocator import keep_freed_memory  # noqa: E402
+from core.tuning import tune_process  # noqa: E402
 from defenses import build_defense  # noqa: E402
 from defenses.base import TrainingPlan  # noqa: E402
 from targets.model import ModelConfig, build_model  # noqa: E402
@@ -74,7 +74,7 @@ def time_row(defense: str, cache: str) -> float:
 
 
 def main() -> int:
-    keep_freed_memory()  # as the CLI does (core/allocator.py)
+    tune_process()  # as the CLI does (core/tuning.py)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--problems", type=int, default=64)
     p.add_argument("--sequential", type=int, default=8, help="problems solved alone (the per-problem baseline)")

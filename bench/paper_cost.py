@@ -27,7 +27,7 @@ from torch.utils.flop_counter import FlopCounterMode
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.step_time import time_steps  # noqa: E402
-from core.allocator import keep_freed_memory  # noqa: E402
+from core.tuning import tune_process  # noqa: E402
 from core.seeds import np_rng  # noqa: E402
 from defenses import BUILTIN  # noqa: E402
 from pipeline.config import AuditConfig, load_profile  # noqa: E402
@@ -60,7 +60,7 @@ def step_flops(cfg: AuditConfig, batch: int) -> float:
 
 
 def main() -> int:
-    keep_freed_memory()  # as the CLI does (core/allocator.py)
+    tune_process()  # as the CLI does (core/tuning.py)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--profile", default="paper")
     p.add_argument("--defenses", default=",".join(BUILTIN))

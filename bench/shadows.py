@@ -19,7 +19,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from attacks.bank import BankConfig, Recipe, train_bank  # noqa: E402
-from core.allocator import keep_freed_memory  # noqa: E402
+from core.tuning import tune_process  # noqa: E402
 from core.cache import Cache  # noqa: E402
 from core.seeds import np_rng  # noqa: E402
 from pipeline.config import AuditConfig, load_profile  # noqa: E402
@@ -29,7 +29,7 @@ from targets.data.windows import build_windows  # noqa: E402
 
 
 def main() -> int:
-    keep_freed_memory()  # as the CLI does (core/allocator.py)
+    tune_process()  # as the CLI does (core/tuning.py)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--profile", default="smoke")
     p.add_argument("--k", type=int, default=4)

@@ -25,7 +25,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from attacks.audit.step import StepAuditConfig, audit_step  # noqa: E402
-from core.allocator import keep_freed_memory  # noqa: E402
+from core.tuning import tune_process  # noqa: E402
 from defenses import TrainingPlan, build_defense  # noqa: E402
 from pipeline.config import AuditConfig, load_profile  # noqa: E402
 from targets.data.sources import load_recordings  # noqa: E402
@@ -35,7 +35,7 @@ from targets.model import build_model  # noqa: E402
 
 
 def main() -> int:
-    keep_freed_memory()  # as the CLI does (core/allocator.py)
+    tune_process()  # as the CLI does (core/tuning.py)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--profile", default="default")
     p.add_argument("--defense", default="dpsgd")

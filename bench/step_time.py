@@ -21,7 +21,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from core.allocator import keep_freed_memory  # noqa: E402
+from core.tuning import tune_process  # noqa: E402
 from defenses import DEFENSES, TrainingPlan, build_defense  # noqa: E402
 from pipeline.config import AuditConfig, load_profile  # noqa: E402
 from targets.model import build_model, count_parameters  # noqa: E402
@@ -51,10 +51,10 @@ def main() -> int:
     p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--steps", type=int, default=5)
     p.add_argument("--json", action="store_true")
-    p.add_argument("--system-malloc", action="store_true",
-                   help="leave glibc's allocator as it is (the CLI tunes it: core/allocator.py)")
+    p.add_argument("--untuned", action="store_true",
+                   help="leave the process as it starts (the CLI tunes it: core/tuning.py)")
     args = p.parse_args()
-    tuned = False if args.system_malloc else keep_freed_memory()
+    tuned = False if args.untuned else all(tune_process().values())
     cfg = AuditConfig.from_dict(load_profile(args.profile))
     gen = torch.Generator().manual_seed(1)
     b = cfg.train.batch_size
@@ -76,7 +76,7 @@ def main() -> int:
     n_params = count_parameters(build_model(cfg.model, generator=torch.Generator()))
     print(f"model {cfg.model.variant} ({n_params} parameters), batch {b}, torch threads "
           f"{torch.get_num_threads()}, {args.rounds} rounds x {args.steps} steps, "
-          f"allocator {'tuned' if tuned else 'as the system has it'}")
+          f"process {'tuned' if tuned else 'untuned'}")
     print(f"{'defense':<12} {'ms/step':>8} {'ratio':>6} {'target':>7}")
     for n in names:
         ms = 1e3 * statistics.median(seconds[n])

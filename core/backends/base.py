@@ -16,7 +16,7 @@ from typing import Any, ClassVar
 import torch
 from tqdm import tqdm
 
-from core.allocator import keep_freed_memory
+from core.tuning import tune_process
 from core.config import Config, require
 
 Task = Callable[[Any, Any], Any]
@@ -54,7 +54,7 @@ def worker_setup(threads: int, levels: dict[str, int]) -> None:
     """A worker process's torch threads and log levels, as the driver asked (spawned and Ray workers
     start with neither)."""
     torch.set_num_threads(max(1, int(threads)))
-    keep_freed_memory()
+    tune_process()
     if not logging.getLogger().handlers:
         logging.basicConfig(level=levels.get("", logging.WARNING), format="%(levelname)s %(name)s: %(message)s")
     for name, level in levels.items():

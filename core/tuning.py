@@ -1,21 +1,29 @@
-"""Keep freed memory in the process instead of handing it back to the OS after every step.
+"""Process settings every entry point applies once (the CLI, the backends' workers, the benches):
+`tune_process()`. Numbers are unchanged by either; only where memory and threads come from moves.
 
+1. numpy's BLAS on one thread. numpy's OpenBLAS keeps its own threads busy-waiting for a while
+   after each call, and on a 2-core machine they take the cores from torch's OpenMP threads: a
+   ConvXformer forward pass right after the trajectory attack's Kalman smoother (small numpy
+   matrix products) took 117 ms instead of 28 ms for 256 windows, and the attack's 2,880 predictor
+   calls took 141 s instead of about 50 (the `default` profile, `none`). The project's numpy
+   linear algebra is on matrices of a few rows, where a second thread buys nothing.
+
+2. Freed memory kept in the process instead of handed back to the OS after every step.
 A training step of a per-sample-gradient defense creates and frees tens of megabytes of per-example
 tensors ((B, *shape) for every parameter: 64 x 1.7e5 floats for `pico`). glibc's malloc serves
 blocks above its mmap threshold with fresh mappings and trims freed heap tops, so each step pays a
 page fault for every 4 KiB it touches again; on the 2-core reference machine that was a third of a
 DP-SGD step (bench/step_time.py, docs/architecture.md section 5). Raising the mmap threshold to
 its ceiling and the trim threshold well above one step's working set makes the allocator reuse the
-same pages. Numbers are unchanged: only where memory comes from moves.
-
-Called once per process by the entry points (the CLI, the backends' workers, the benches); a no-op
-where the C library is not glibc.
+same pages. A no-op where the C library is not glibc.
 """
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
 import logging
+
+from threadpoolctl import threadpool_limits
 
 log = logging.getLogger(__name__)
 _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3  # <malloc.h>
@@ -41,3 +49,14 @@ def keep_freed_memory() -> bool:
         (_M_MMAP_THRESHOLD, MMAP_THRESHOLD), (_M_TRIM_THRESHOLD, TRIM_THRESHOLD), (_M_TOP_PAD, TOP_PAD)))
     _done = ok
     return ok
+
+
+def single_threaded_numpy_blas() -> None:
+    """numpy's BLAS (OpenBLAS, not torch's) limited to one thread for the rest of the process."""
+    threadpool_limits(limits=1, user_api="blas")
+
+
+def tune_process() -> dict[str, bool]:
+    """Both settings above; what was applied."""
+    single_threaded_numpy_blas()
+    return {"numpy_blas_threads_1": True, "malloc_keeps_memory": keep_freed_memory()}
