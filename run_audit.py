@@ -20,10 +20,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from core.tuning import tune_process
 from core.backends import BACKENDS, STATUS_LOGGER
 from core.cache import Cache
 from core.errors import ConfigError, InputError, TrainingDiverged
+from core.tuning import tune_process
 from defenses import BUILTIN, DEFENSES
 from pipeline.config import ATTACK_FAMILIES, AuditConfig
 from pipeline.run import (

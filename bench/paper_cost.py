@@ -27,8 +27,8 @@ from torch.utils.flop_counter import FlopCounterMode
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.step_time import time_steps  # noqa: E402
-from core.tuning import tune_process  # noqa: E402
 from core.seeds import np_rng  # noqa: E402
+from core.tuning import tune_process  # noqa: E402
 from defenses import BUILTIN  # noqa: E402
 from pipeline.config import AuditConfig, load_profile  # noqa: E402
 from targets.data.splits import make_splits  # noqa: E402

@@ -19,9 +19,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from attacks.bank import BankConfig, Recipe, train_bank  # noqa: E402
-from core.tuning import tune_process  # noqa: E402
 from core.cache import Cache  # noqa: E402
 from core.seeds import np_rng  # noqa: E402
+from core.tuning import tune_process  # noqa: E402
 from pipeline.config import AuditConfig, load_profile  # noqa: E402
 from targets.data.sources import load_recordings  # noqa: E402
 from targets.data.splits import make_splits  # noqa: E402

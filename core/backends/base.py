@@ -16,8 +16,8 @@ from typing import Any, ClassVar
 import torch
 from tqdm import tqdm
 
-from core.tuning import tune_process
 from core.config import Config, require
+from core.tuning import tune_process
 
 Task = Callable[[Any, Any], Any]
 STATUS_LOGGER = "status"  # one-line phase status (the CLI shows it on stderr unless --quiet)
