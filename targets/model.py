@@ -16,8 +16,10 @@ Departures from the paper, all deliberate:
   (kernel = stride) as patch matrices (`PatchConv`), the pointwise ones as `nn.Linear`, the depthwise
   one as a sum of shifted copies; each is the same linear map as the paper's Conv1d (tests compare with
   `torch.nn.functional.conv1d`) and several times faster to differentiate on a CPU.
-- Attention is written from `nn.Linear` with explicit softmax(QK^T/sqrt(d))V, so per-sample
-  gradients (torch.func) and double back-propagation (gradient inversion) work on the CPU.
+- Attention is written from `nn.Linear` with explicit softmax(QK^T/sqrt(d))V whenever autograd
+  records, so per-sample gradients (torch.func) and double back-propagation (gradient inversion)
+  work on the CPU; without gradients (every prediction) the fused `scaled_dot_product_attention`
+  computes the same map faster (tests compare the two).
 - DropPath takes its randomness as an input (`drop_u`, uniform draws per example and per path)
   instead of reading a global RNG, so training is reproducible from a generator and per-sample
   gradients under `vmap` see exactly the masks of the batched computation.
@@ -133,9 +135,9 @@ class DepthwiseConv(nn.Module):
         xp = nn.functional.pad(x, (0, 0, pad, pad))  # (B, L, C) -> (B, L + k - 1, C)
         n = x.shape[1]
         # a sum of k shifted copies: cheaper than unfold and batched natively under vmap
-        out = self.bias + xp[:, 0:n] * self.weight[:, 0]
+        out = torch.addcmul(self.bias, xp[:, 0:n], self.weight[:, 0])  # bias + x * w_0, one op
         for j in range(1, self.k):
-            out = out + xp[:, j:j + n] * self.weight[:, j]
+            out = torch.addcmul(out, xp[:, j:j + n], self.weight[:, j])
         return out
 
 
@@ -175,8 +177,12 @@ class EncoderLayer(nn.Module):
         h = self.heads
         qkv = self.qkv(x).view(b, n, 3, h, c // h)  # (B, L, 3C) -> (B, L, 3, H, D)
         q, k, v = qkv.permute(2, 0, 3, 1, 4)  # (B, L, 3, H, D) -> 3 x (B, H, L, D)
-        att = torch.softmax(q @ k.transpose(-2, -1) / math.sqrt(c // h), dim=-1)  # (B, H, L, L)
-        out = (att @ v).transpose(1, 2).reshape(b, n, c)  # (B, H, L, D) -> (B, L, H, D) -> (B, L, C)
+        if torch.is_grad_enabled():  # explicit: twice differentiable, and batched by vmap, everywhere
+            att = torch.softmax(q @ k.transpose(-2, -1) / math.sqrt(c // h), dim=-1)  # (B, H, L, L)
+            out = att @ v  # (B, H, L, D)
+        else:  # inference (predictions, MIA signals, TRA): the same map by the fused kernel, ~20% faster
+            out = nn.functional.scaled_dot_product_attention(q, k, v)  # (B, H, L, D)
+        out = out.transpose(1, 2).reshape(b, n, c)  # (B, H, L, D) -> (B, L, H, D) -> (B, L, C)
         return self.proj(out)
 
     def forward(self, x: torch.Tensor, u: torch.Tensor | None) -> torch.Tensor:

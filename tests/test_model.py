@@ -112,3 +112,12 @@ def test_group_norm_equals_torch_group_norm() -> None:
         n.bias.uniform_(-1, 1)
     ref = torch.nn.functional.group_norm(x.transpose(1, 2), 1, n.weight, n.bias).transpose(1, 2)
     torch.testing.assert_close(n(x), ref, atol=1e-5, rtol=1e-4)
+
+
+def test_fused_inference_attention_equals_the_explicit_one() -> None:
+    m = make("nano").eval()
+    x = torch.randn(4, 6, 200, generator=torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        fused = m(x)
+    explicit = m(x).detach()  # grad enabled: the explicit softmax path
+    torch.testing.assert_close(fused, explicit, rtol=1e-5, atol=1e-6)
