@@ -102,11 +102,12 @@ def hooked_per_sample_gradients(model: nn.Module, x: torch.Tensor, loss_of: Loss
 
     handles = [m.register_forward_hook(keep) for m in owners]
     try:
-        losses = loss_of(x)  # (B,)
+        with torch.enable_grad():  # as torch.func.grad, this ignores an enclosing no_grad
+            losses = loss_of(x)  # (B,)
+            outs = torch.autograd.grad(losses.sum(), [o for _, _, o in seen], allow_unused=True)
     finally:
         for h in handles:
             h.remove()
-    outs = torch.autograd.grad(losses.sum(), [o for _, _, o in seen], allow_unused=True)
     acc: Grads = {}
     for (mod, a, o), g in zip(seen, outs, strict=True):
         prefix, rule = owners[mod]

@@ -94,3 +94,13 @@ def test_a_module_without_a_rule_falls_back_to_vmap() -> None:
     _, ref = per_sample_gradients_vmap(m, x, y, None)
     assert torch.allclose(grads["scale"], ref["scale"])
     assert grads["scale"].shape == (4, 2)
+
+
+def test_an_enclosing_no_grad_does_not_change_the_result() -> None:
+    m = build_model(ModelConfig(variant="pico"), generator=torch.Generator().manual_seed(6))
+    x, y, u = batch(3, m.n_drop, seed=1)
+    _, free = per_sample_gradients(m, x, y, u)
+    with torch.no_grad():
+        _, inside = per_sample_gradients(m, x, y, u)
+    for name in free:
+        assert torch.equal(free[name], inside[name]), name
