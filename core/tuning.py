@@ -23,7 +23,7 @@ import ctypes
 import ctypes.util
 import logging
 
-from threadpoolctl import threadpool_limits
+from threadpoolctl import threadpool_info, threadpool_limits
 
 log = logging.getLogger(__name__)
 _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3  # <malloc.h>
@@ -51,12 +51,13 @@ def keep_freed_memory() -> bool:
     return ok
 
 
-def single_threaded_numpy_blas() -> None:
-    """numpy's BLAS (OpenBLAS, not torch's) limited to one thread for the rest of the process."""
+def single_threaded_numpy_blas() -> bool:
+    """numpy's BLAS (OpenBLAS, not torch's) limited to one thread for the rest of the process;
+    whether every BLAS pool the process loaded now has one thread."""
     threadpool_limits(limits=1, user_api="blas")
+    return all(d["num_threads"] == 1 for d in threadpool_info() if d["user_api"] == "blas")
 
 
 def tune_process() -> dict[str, bool]:
-    """Both settings above; what was applied."""
-    single_threaded_numpy_blas()
-    return {"numpy_blas_threads_1": True, "malloc_keeps_memory": keep_freed_memory()}
+    """Both settings above; which of them hold now."""
+    return {"numpy_blas_threads_1": single_threaded_numpy_blas(), "malloc_keeps_memory": keep_freed_memory()}

@@ -151,8 +151,11 @@ class LowRankDefense(Defense):
         shapes = {name: matrix_shape(g.shape) for name, g in grads.items()}
         ranks = {name: min(cfg.rank, *shapes[name]) for name in names}
         groups: dict[tuple[int, int], list[str]] = {}
+        rows: list[str] = []  # 0-D and 1-D tensors (one row) take the closed form of _release_rows
         for name in names:
-            if shapes[name][0] > 1:  # 0-D and 1-D tensors (one row) take the closed form of _release_rows
+            if shapes[name][0] == 1:
+                rows.append(name)
+            else:
                 groups.setdefault(shapes[name], []).append(name)
 
         factors = {}
@@ -167,7 +170,6 @@ class LowRankDefense(Defense):
         z = torch.randn(sum(per_tensor), generator=generator, dtype=ref.dtype, device=generator.device)
         z_of = dict(zip(names, torch.split(z.to(ref.device), per_tensor), strict=True))
 
-        rows = [p for p in names if shapes[p][0] == 1]
         out: Grads = self._release_rows(grads, rows, lam, z_of) if rows else {}
         for (m, n), members in groups.items():
             u, s, vh = factors[(m, n)]  # (G, m, k), (G, k), (G, k, n)
@@ -188,9 +190,9 @@ class LowRankDefense(Defense):
                 out[p] = released[i].reshape(grads[p].shape)  # (m, n) -> parameter shape
         return {p: out[p] for p in names}
 
-    def _noise_scale(self, lam: torch.Tensor) -> torch.Tensor:
+    def _noise_scale(self, lam: torch.Tensor | float) -> torch.Tensor | float:
         """The std factor of xi per tensor, sigma lambda ("std") or sqrt(sigma lambda) ("variance")."""
-        return self.sigma * lam if self.config.xi_scale == "std" else (self.sigma * lam).sqrt()
+        return self.sigma * lam if self.config.xi_scale == "std" else (self.sigma * lam) ** 0.5
 
     def _release_rows(self, grads: Grads, rows: list[str], lam: dict[str, float], z_of: Grads) -> Grads:
         """The mechanism on tensors that matricize to one row g (1 x n), all at once: their SVD is
@@ -232,7 +234,7 @@ class LowRankDefense(Defense):
         lam_t = torch.tensor([lam], dtype=s.dtype, device=s.device)  # (1,)
         s_clip = torch.minimum(s, lam_t[:, None])  # (1, k)
         w = self.weights(s, s_clip)[0].double()  # (1, k) -> (k,)
-        scale = self.sigma * lam if cfg.xi_scale == "std" else math.sqrt(self.sigma * lam)
+        scale = self._noise_scale(lam)
         row, col = divmod(int(index), cols)
         u_r, v_c = u[0, row].double(), vh[0, :, col].double()  # (k,), (k,)
         mean = float((u_r * s_clip[0].double() * v_c).sum())
