@@ -5,7 +5,8 @@
    after each call, and on a 2-core machine they take the cores from torch's OpenMP threads: a
    ConvXformer forward pass right after the trajectory attack's Kalman smoother (small numpy
    matrix products) took 117 ms instead of 28 ms for 256 windows, and the attack's 2,880 predictor
-   calls took 141 s instead of about 50 (the `default` profile, `none`). The project's numpy
+   calls took 141 s; with one BLAS thread the whole phase took 77 s (the `default` profile, `none`,
+   its bank cached). The project's numpy
    linear algebra is on matrices of a few rows, where a second thread buys nothing.
 
 2. Freed memory kept in the process instead of handed back to the OS after every step.
