@@ -1,4 +1,4 @@
-"""Audit statistics (attacks/audit/bounds.py): hand-computed values and scipy, slow-vs-fast
+"""Audit statistics (attacks/audit/bounds.py, attacks/audit/one_run.py): hand-computed values and scipy, slow-vs-fast
 comparisons, monotonicity and the sample-size ceiling. The step game is tests/test_step_audit.py."""
 from __future__ import annotations
 
@@ -8,11 +8,10 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from attacks.audit.bounds import (
+from attacks.audit.bounds import eps_lb_from_rates, max_certifiable_from_rates
+from attacks.audit.one_run import (
     best_one_run_guesses,
-    eps_lb_from_rates,
     eps_lb_one_run,
-    max_certifiable_from_rates,
     max_certifiable_one_run,
     one_run_counts,
     one_run_p_value,

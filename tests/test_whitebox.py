@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from attacks.audit.bounds import best_score_and_guesses
+from attacks.audit.one_run import best_score_and_guesses
 from attacks.audit.whitebox import DiracCanaries, choose_cells, white_box_one_run
 from attacks.bank import Recipe
 from core.cache import Cache

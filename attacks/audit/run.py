@@ -5,11 +5,11 @@
   settings; warmed up on canary-free batches by the game, not loaded from the target's state) plays
   the canary game on per-sample gradients of real training windows, taken at the target's final
   weights. eps_LB is compared with `per_step_claim()`.
-- One run (Steinke, Nasr, Jagielski 2023; attacks/audit/bounds.py): m canaries -- IMU windows of
+- One run (Steinke, Nasr, Jagielski 2023; attacks/audit/one_run.py): m canaries -- IMU windows of
   held-out recordings with velocity labels drawn at random (uniform heading, speed ~ U(0.5, 2) m/s) -- each
   inserted with probability 1/2 into the training set of one extra model trained by the one training
   function under the defense; each canary is scored by -loss of that model; guess counts chosen on
-  a held-out half (attacks.audit.bounds.best_one_run_guesses). eps_LB is compared with that model's
+  a held-out half (attacks.audit.one_run.best_one_run_guesses). eps_LB is compared with that model's
   claimed whole-run epsilon (its dataset includes the inserted canaries).
 Departure: the one-run audit trains its own model (the canaries would otherwise change the target
 that the other attacks see); it shares the target's recipe but is not the target.
@@ -22,7 +22,8 @@ import time
 import numpy as np
 import torch
 
-from attacks.audit.bounds import best_one_run_guesses, best_score_and_guesses, verdict
+from attacks.audit.bounds import verdict
+from attacks.audit.one_run import best_one_run_guesses, best_score_and_guesses
 from attacks.audit.step import StepAuditConfig, audit_step
 from attacks.audit.whitebox import white_box_one_run
 from attacks.bank import Bank, FamilyResult, Recipe, model_seed

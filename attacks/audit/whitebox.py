@@ -9,7 +9,7 @@ the defense shapes it as it would any example (`Defense.canary_gradient`: AdaCli
 m + b * (C e), so that its transformed, clipped gradient is C e). Each canary's score is the sum,
 over every step of the run, of the released update's component along its coordinate, recorded
 during training (`targets.train.StepProbe`). The scores and inclusions go to
-`attacks.audit.bounds.best_one_run_guesses`, and the bound is compared with the run's whole claim.
+`attacks.audit.one_run.best_one_run_guesses`, and the bound is compared with the run's whole claim.
 
 Choices: the cells are little-used coordinates of the matrix-shaped parameters, at most one per row
 and per column of a parameter (`choose_cells`), from a fixed batch at the audit model's initial
