@@ -17,6 +17,12 @@ from defenses import DEFENSES, TrainingPlan
 PLAN = TrainingPlan(dataset_size=100, batch_size=10, steps=10, eps=1.0, delta=1e-5)
 
 
+# GIA at a tenth of smoke's optimisation budget: these tests check files, columns and the cache, not
+# attack strength (the smoke gate of .ci/run runs the profile as it is)
+LIGHT_GIA = ("--set", "gia.attack_settings.invertgrad.steps=10", "--set", "gia.n_windows=2",
+             "--set", "gia.n_detail=2", "--set", "gia.n_multi_windows=4")
+
+
 def run(tmp_path: Path, *args: str) -> tuple[int, Path]:
     out = tmp_path / "run"
     code = run_audit.main(["--profile", "smoke", "--quiet", "--out", str(out),
@@ -55,7 +61,7 @@ def test_malformed_ronin_file_exits_2(tmp_path: Path, capsys) -> None:
 
 
 def test_smoke_run_writes_config_first_and_every_table(tmp_path: Path, capsys) -> None:
-    code, out = run(tmp_path, "--defense", "none")
+    code, out = run(tmp_path, "--defense", "none", *LIGHT_GIA)
     assert code == 0
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["profile"] == "smoke" and cfg["run"]["defenses"] == ["none"]
@@ -86,7 +92,7 @@ def test_smoke_run_writes_config_first_and_every_table(tmp_path: Path, capsys) -
     # a re-run with a second seed reuses seed 0's finished job, and the table gets mean and std
     capsys.readouterr()
     assert run_audit.main(["--profile", "smoke", "--out", str(out), "--cache", str(tmp_path / "cache"),
-                           "--defense", "none", "--seeds", "2"]) == 0
+                           "--defense", "none", "--seeds", "2", *LIGHT_GIA]) == 0
     captured = capsys.readouterr()
     printed = captured.out.splitlines()
     done = [x for x in printed if x.startswith("done none")]  # one status line per job, as it finishes
@@ -109,7 +115,7 @@ def test_smoke_run_writes_config_first_and_every_table(tmp_path: Path, capsys) -
     # without the finished-job cache, the models still come from the model cache: same numbers
     for f in (tmp_path / "cache" / "job").glob("*.pt"):
         f.unlink()
-    assert run(tmp_path, "--defense", "none")[0] == 0
+    assert run(tmp_path, "--defense", "none", *LIGHT_GIA)[0] == 0
     again = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
     assert any(r["metric"] == "models_from_cache" and r["value"] == n_models for r in again)
     assert _without_wall((out / "table.csv").read_text()) == _without_wall(first)
@@ -117,7 +123,7 @@ def test_smoke_run_writes_config_first_and_every_table(tmp_path: Path, capsys) -
 
 def test_report_only_and_the_ci_gate(tmp_path: Path, capsys) -> None:
     baseline = tmp_path / "baseline.json"
-    code, out = run(tmp_path, "--defense", "none", "--write-baseline", str(baseline))
+    code, out = run(tmp_path, "--defense", "none", *LIGHT_GIA, "--write-baseline", str(baseline))
     assert code == 0 and json.loads(baseline.read_text())["profile"] == "smoke"
     tables = {name: (out / name).read_bytes() for name in ("table.csv", "table.tex", "table.md")}
     for f in [*out.glob("table.*"), *out.glob("*.png")]:
@@ -128,7 +134,7 @@ def test_report_only_and_the_ci_gate(tmp_path: Path, capsys) -> None:
     assert {"roc-none.png", "gia-none.png", "tra-none.png", "trajectory-none.png"} <= pngs
     capsys.readouterr()
     # the gate passes on the baseline's own run, whether re-run from the cache or re-reported
-    assert run(tmp_path, "--defense", "none", "--check", str(baseline))[0] == 0
+    assert run(tmp_path, "--defense", "none", *LIGHT_GIA, "--check", str(baseline))[0] == 0
     assert "check passed" in capsys.readouterr().out
     # ... and fails on a doctored run whose membership attack is stronger
     doctored = tmp_path / "doctored"
