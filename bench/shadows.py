@@ -7,6 +7,10 @@ The baseline is one model trained the ordinary way (one process, torch's default
 bank then trains K models with `--workers` processes of one thread each (attacks/bank.py). A ratio
 below 1.0 means the bank uses the machine better than training the models one after another.
 Caching is off for both, so nothing is loaded instead of trained.
+
+`--floor` also trains one model on one thread, the work each bank worker does: one-thread time /
+(workers x baseline) is the ratio a pool of `--workers` processes would reach if they shared the
+machine perfectly (no start-up, no memory contention), the floor of this design.
 """
 from __future__ import annotations
 
@@ -15,6 +19,8 @@ import json
 import sys
 import time
 from pathlib import Path
+
+import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -36,6 +42,7 @@ def main() -> int:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--defense", default="none")
     p.add_argument("--epochs", type=int, default=None, help="override train.epochs")
+    p.add_argument("--floor", action="store_true", help="also time one model on one thread (the pool's floor)")
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     cfg = AuditConfig.from_dict(load_profile(args.profile))
@@ -55,11 +62,22 @@ def main() -> int:
                cache=Cache(None))
     t_bank = time.perf_counter() - start
     ratio = t_bank / (args.k * t_one)
+    out = {"ratio": ratio, "t_one_s": t_one, "t_bank_s": t_bank, "k": args.k}
+    if args.floor:
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        start = time.perf_counter()
+        train_bank(recipe, windows, one_split, val_idx, cfg=BankConfig(n_models=2, workers=1), cache=Cache(None))
+        out["t_one_1thread_s"] = (time.perf_counter() - start) / 2
+        torch.set_num_threads(threads)
+        out["floor"] = out["t_one_1thread_s"] / (args.workers * t_one)
     if args.json:
-        print(json.dumps({"ratio": ratio, "t_one_s": t_one, "t_bank_s": t_bank, "k": args.k}))
+        print(json.dumps(out))
     else:
+        floor = (f"; one thread {out['t_one_1thread_s']:.1f} s per model, floor {out['floor']:.2f}"
+                 if args.floor else "")
         print(f"one model {t_one:.1f} s; {args.k} models with {args.workers} workers {t_bank:.1f} s; "
-              f"ratio {ratio:.2f} (target < 1.0)")
+              f"ratio {ratio:.2f} (target < 1.0){floor}")
     return 0
 
 
