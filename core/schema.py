@@ -47,6 +47,7 @@ ONERUN_CLAIM = (AUDIT_ONERUN, "eps_claimed")
 ONERUN_BOUND = (AUDIT_ONERUN, "eps_lb")
 ATE = (UTILITY_BANK, "ate")
 ATE_SD = (UTILITY_BANK, "ate_sd")
+ATE_NAIVE = (UTILITY_NAIVE, "ate")  # the constant-speed baseline
 MIA_AUC = (MIA_BEST, "auc")
 MIA_AUC_LO = (MIA_BEST, "auc_lo")
 MIA_AUC_HI = (MIA_BEST, "auc_hi")

@@ -17,6 +17,7 @@ import matplotlib
 
 matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 import seaborn as sns  # noqa: E402
 
@@ -28,6 +29,7 @@ from core.schema import (  # noqa: E402
     ARRAY_TRA,
     ARRAY_TRAJECTORY,
     ATE,
+    ATE_NAIVE,
     ATE_SD,
     MIA_AUC,
     MIA_AUC_HI,
@@ -171,10 +173,21 @@ def ate_eps_plot(rows: list[Row], path: Path) -> None:
     for (d, e), v in _per_seed(rows, ATE).items():
         if e is None:
             ax.axhline(float(np.mean(v)), color="k", ls=":", label=f"{d} (no privacy)")
+    naive = [x for v in _per_seed(rows, ATE_NAIVE).values() for x in v]
+    if naive:  # a model above this line navigates worse than walking on at constant speed
+        ax.axhline(float(np.mean(naive)), color="grey", ls="-.", label="constant-speed baseline")
     ax.set(xscale="log", yscale="log", xlabel="target eps", ylabel="ATE (m)",
            title=f"utility versus privacy (bars: {bars_are})")
+    _eps_ticks(ax, series_eps=[e for c in series.values() for e in c["eps"]])
     ax.legend(fontsize=7)
     _save(fig, path)
+
+
+def _eps_ticks(ax: plt.Axes, *, series_eps: list[float]) -> None:
+    """The grid's eps values as plain tick labels on the log axis (0.5, 1, 2, ... not 2 x 10^0)."""
+    ticks = sorted(set(series_eps))
+    ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
+    ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
 
 
 def mia_eps_plot(rows: list[Row], path: Path) -> None:
@@ -203,6 +216,7 @@ def mia_eps_plot(rows: list[Row], path: Path) -> None:
     ax.axhline(0.5, color="grey", lw=0.8, label="chance")
     ax.set(xscale="log", xlabel="target eps", ylabel="headline MIA AUC",
            title="membership inference versus privacy (95% intervals)")
+    _eps_ticks(ax, series_eps=[e for pts in _curves(auc).values() for e, _ in pts])
     ax.legend(fontsize=7)
     _save(fig, path)
 

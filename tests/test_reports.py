@@ -235,3 +235,21 @@ def test_an_eps_grid_writes_both_eps_plots(tmp_path: Path) -> None:
     assert {"ate_vs_eps.png", "mia_auc_vs_eps.png"} <= written
     single = [r for r in _grid_rows() if r.eps_target in (None, 1.0)]
     assert not {"ate_vs_eps.png", "mia_auc_vs_eps.png"} & {p.name for p in write_plots(single, {}, tmp_path / "one")}
+
+
+def test_the_ate_plot_draws_the_constant_speed_baseline_and_plain_eps_ticks(tmp_path: Path, monkeypatch) -> None:
+    import reports.plots as plots
+    figures = []
+    monkeypatch.setattr(plots, "_save", lambda fig, path: figures.append(fig))
+    rows = _grid_rows()
+    plots.ate_eps_plot(rows, tmp_path / "a.png")
+    (ax,) = figures[-1].axes
+    assert "constant-speed baseline" not in ax.get_legend_handles_labels()[1]  # no naive rows, no line
+    naive = [Row(defense="dpsgd", eps_target=e, seed=s, component="utility.naive", metric="ate", value=20.0 + s)
+             for e in (0.5, 1.0, 4.0) for s in (0, 1)]
+    plots.ate_eps_plot(rows + naive, tmp_path / "b.png")
+    (ax,) = figures[-1].axes
+    handles, labels = ax.get_legend_handles_labels()
+    line = handles[labels.index("constant-speed baseline")]
+    assert line.get_ydata()[0] == pytest.approx(20.5)  # the mean over every row's naive ATE
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["0.5", "1", "4"]
