@@ -10,7 +10,8 @@ Caching is off for both, so nothing is loaded instead of trained.
 
 `--floor` also trains one model on one thread, the work each bank worker does: one-thread time /
 (workers x baseline) is the ratio a pool of `--workers` processes would reach if they shared the
-machine perfectly (no start-up, no memory contention), the floor of this design.
+machine perfectly (no start-up, no memory contention), the floor of this design. It is timed
+last, after the process has warmed up, so on tiny profiles (smoke) it reads too low; use default.
 """
 from __future__ import annotations
 
@@ -54,9 +55,14 @@ def main() -> int:
     recipe = Recipe(model_cfg=cfg.model, train_cfg=cfg.train, defense=args.defense,
                     defense_settings=cfg.defense_settings.get(args.defense, {}), eps=1.0, delta=1e-5, seed=0)
     one_split = make_splits(windows.recordings, n_models=2, cfg=cfg.split, rng=np_rng(0, "splits"))
-    start = time.perf_counter()
-    train_bank(recipe, windows, one_split, val_idx, cfg=BankConfig(n_models=2, workers=1), cache=Cache(None))
-    t_one = (time.perf_counter() - start) / 2
+
+    def one_model_s() -> float:
+        """Seconds per model of two trained one after another in this process, with its threads."""
+        start = time.perf_counter()
+        train_bank(recipe, windows, one_split, val_idx, cfg=BankConfig(n_models=2, workers=1), cache=Cache(None))
+        return (time.perf_counter() - start) / 2
+
+    t_one = one_model_s()
     start = time.perf_counter()
     train_bank(recipe, windows, splits, val_idx, cfg=BankConfig(n_models=args.k, workers=args.workers),
                cache=Cache(None))
@@ -66,9 +72,7 @@ def main() -> int:
     if args.floor:
         threads = torch.get_num_threads()
         torch.set_num_threads(1)
-        start = time.perf_counter()
-        train_bank(recipe, windows, one_split, val_idx, cfg=BankConfig(n_models=2, workers=1), cache=Cache(None))
-        out["t_one_1thread_s"] = (time.perf_counter() - start) / 2
+        out["t_one_1thread_s"] = one_model_s()
         torch.set_num_threads(threads)
         out["floor"] = out["t_one_1thread_s"] / (args.workers * t_one)
     if args.json:

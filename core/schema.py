@@ -107,7 +107,7 @@ SOURCES: dict[str, tuple[str, str]] = {
     "ate_euclid": (UTILITY_BANK, "ate_euclidean"),
     "rte": (UTILITY, "rte"),
     "vel_rmse": (UTILITY, "vel_rmse"),
-    "ate_naive": (UTILITY_NAIVE, "ate"),
+    "ate_naive": ATE_NAIVE,
     "model": (RUN, "model"),
     "wall_s": WALL_S,
 }

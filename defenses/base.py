@@ -17,6 +17,7 @@ from __future__ import annotations
 import abc
 import copy
 import dataclasses
+import math
 from typing import Any, ClassVar
 
 import numpy as np
@@ -208,6 +209,15 @@ class Defense(abc.ABC):
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if state:
             raise ConfigError(f"defense {self.name!r} has no state, got keys {sorted(state)}")
+
+
+def matrix_shape(shape: torch.Size) -> tuple[int, int]:
+    """(out, rest) of a parameter tensor: 0-D -> 1 x 1, 1-D (n,) -> 1 x n, (o, *r) -> o x prod(r)."""
+    if len(shape) == 0:
+        return 1, 1
+    if len(shape) == 1:
+        return 1, int(shape[0])
+    return int(shape[0]), math.prod(shape[1:])
 
 
 def gaussian_draws(mean: float, std: float, n: int, generator: torch.Generator) -> np.ndarray:

@@ -31,7 +31,7 @@ import torch
 
 from core.config import Config, require
 from defenses.accounting import require_accounting
-from defenses.base import Grads
+from defenses.base import Grads, matrix_shape
 from defenses.gaussian import (
     SAMPLERS,
     ClippedGaussianDefense,
@@ -40,7 +40,7 @@ from defenses.gaussian import (
     per_sample_batch,
     per_sample_norms,
 )
-from defenses.lowrank import SVD_METHODS, matrix_shape, truncated_svd
+from defenses.lowrank import SVD_METHODS, truncated_svd
 
 _DRAW_ELEMENTS = 1 << 22  # entries per chunk of stacked draws in release_samples (bounds memory)
 

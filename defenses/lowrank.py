@@ -31,27 +31,17 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import math
 
 import numpy as np
 import torch
 
 from core.config import Config, require
 from defenses.accounting import calibrate, gaussian_step_epsilon, require_accounting
-from defenses.base import Defense, Grads, Guarantee, TrainingPlan, gaussian_draws
+from defenses.base import Defense, Grads, Guarantee, TrainingPlan, gaussian_draws, matrix_shape
 
 NOISE_SHAPES = ("full", "diagonal")
 XI_SCALES = ("std", "variance")
 SVD_METHODS = ("auto", "exact", "randomized")
-
-
-def matrix_shape(shape: torch.Size) -> tuple[int, int]:
-    """(out, rest) of a parameter tensor: 0-D -> 1 x 1, 1-D (n,) -> 1 x n, (o, *r) -> o x prod(r)."""
-    if len(shape) == 0:
-        return 1, 1
-    if len(shape) == 1:
-        return 1, int(shape[0])
-    return int(shape[0]), math.prod(shape[1:])
 
 
 def randomized_svd(

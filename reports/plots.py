@@ -17,7 +17,6 @@ import matplotlib
 
 matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402
-import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 import seaborn as sns  # noqa: E402
 
@@ -187,7 +186,7 @@ def _eps_ticks(ax: plt.Axes, *, series_eps: list[float]) -> None:
     """The grid's eps values as plain tick labels on the log axis (0.5, 1, 2, ... not 2 x 10^0)."""
     ticks = sorted(set(series_eps))
     ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
-    ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
+    ax.xaxis.minorticks_off()
 
 
 def mia_eps_plot(rows: list[Row], path: Path) -> None:

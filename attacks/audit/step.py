@@ -59,7 +59,7 @@ from attacks.audit.bounds import (
     verdict,
 )
 from core.config import Config, require
-from defenses.base import Defense, Grads, has_closed_form
+from defenses.base import Defense, Grads, has_closed_form, matrix_shape
 
 log = logging.getLogger(__name__)
 GradSource = Callable[[torch.Generator], Grads] | Mapping[str, torch.Tensor]
@@ -163,15 +163,9 @@ def choose_canary(probe: list[Grads], param: str | None) -> tuple[str, tuple[int
     if param not in first:
         raise ValueError(f"canary_param={param!r} is not a gradient name; known: {sorted(first)}")
     g = torch.cat([b[param] for b in probe])  # n_probe x (B, *shape) -> (N, *shape)
-    mat = g.reshape(g.shape[0], *_matrix(g.shape[1:])).double()  # (N, *shape) -> (N, out, rest)
+    mat = g.reshape(g.shape[0], *matrix_shape(g.shape[1:])).double()  # (N, *shape) -> (N, out, rest)
     energy = mat.square().sum(0)  # (out, rest)
     return param, (int(energy.sum(1).argmin()), int(energy.sum(0).argmin()))
-
-
-def _matrix(shape: torch.Size) -> tuple[int, int]:
-    if len(shape) == 0:
-        return 1, 1
-    return (1, shape[0]) if len(shape) == 1 else (shape[0], shape[1:].numel())
 
 
 def _threshold_table(s: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -216,7 +210,7 @@ def _canary_norm(defense: Defense, base: Grads, param: str, cfg: StepAuditConfig
     n_c = cfg.canary_scale * base_norm
     if defense.subspace_rank() is not None:  # enter the top-k: be D''s largest singular direction
         g = base[param].mean(0)
-        top = float(torch.linalg.matrix_norm(g.reshape(*_matrix(g.shape)).double(), ord=2))
+        top = float(torch.linalg.matrix_norm(g.reshape(*matrix_shape(g.shape)).double(), ord=2))
         n_c = max(n_c, 2.0 * (next(iter(base.values())).shape[0] + 1) * top)
     return n_c if n_c > 0 else 1.0
 
@@ -255,7 +249,7 @@ def audit_step(defense: Defense, source: GradSource, *, config: StepAuditConfig,
         param, (row, col) = choose_canary([base], cfg.canary_param)
         if cfg.neighbour == "zeros":
             base = {k: torch.zeros_like(g) for k, g in base.items()}
-        m_cols = _matrix(base[param].shape[1:])[1]
+        m_cols = matrix_shape(base[param].shape[1:])[1]
         index = row * m_cols + col
         n_c = _canary_norm(defense, base, param, cfg)
         canary = defense.canary_gradient(param, index, n_c, base)
