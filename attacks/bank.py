@@ -9,9 +9,10 @@ attack retrains nothing.
 
 Speed (docs/architecture.md section 5): a ConvXformer small enough for a CPU uses one core poorly,
 so the bank trains models in parallel worker processes, one thread each (`BankConfig.workers`).
-Workers write their models to the cache and the parent then loads them from it, so the parent's
-models are those of a sequential run (up to the order of float reductions, which the thread count
-changes). `bench/shadows.py` measures the gain.
+Workers write their models to the cache and the parent then loads them from it; a model the parent
+trains itself (one worker, or one model missing) trains on one thread as well, so a model is the
+same whether it was trained in a worker or in the parent, cold or on resume (the thread count sets
+the order of float reductions). `bench/shadows.py` measures the gain.
 
 Signals (docs/methods.md section 2.1): the loss and the 2-D residual of every model on every window
 of the pool recordings, computed once in eval mode (no augmentation, no DropPath) and cached as
@@ -30,7 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from core.backends import LOCAL, Backend
+from core.backends import LOCAL, Backend, torch_threads
 from core.cache import Cache, content_key
 from core.config import Config, require
 from core.device import device_kind
@@ -127,9 +128,11 @@ def train_bank(recipe: Recipe, windows: WindowSet, splits: Splits, val_idx: np.n
         if backend.remote or (cfg.workers > 1 and len(missing) > 1):
             backend.map(_train_task, (recipe, windows, splits, val_idx, str(work_cache.root)), missing,
                         workers=cfg.workers, desc=f"models [{recipe.defense}]", progress=progress)
-        # Sequential, or loading what the workers cached: the same function, the same keys.
-        models = [have[i] or _train_one(recipe, windows, splits, val_idx, i, work_cache, progress)
-                  for i in range(k)]
+        # Sequential, or loading what the workers cached: the same function, the same keys, and a
+        # worker's one thread, so a model does not depend on how many others were missing.
+        with torch_threads(1):
+            models = [have[i] or _train_one(recipe, windows, splits, val_idx, i, work_cache, progress)
+                      for i in range(k)]
     # `from_cache` says whether the model existed before this call, not how the parent got it
     return [dataclasses.replace(m, from_cache=have[i] is not None) for i, m in enumerate(models)]
 

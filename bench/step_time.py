@@ -2,6 +2,7 @@
 
     python bench/step_time.py            # a table of ratios
     python bench/step_time.py --json     # {"dpsgd": r, ...}
+    python bench/step_time.py --threads 2  # torch threads (default 1: each bank model trains on one)
 
 The model and batch size are the `default` profile's (or --profile). Each round times every
 defense's steps back to back in a shuffled order, and the reported ratio is the median over rounds
@@ -51,10 +52,13 @@ def main() -> int:
     p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--steps", type=int, default=5)
     p.add_argument("--json", action="store_true")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads; 1 (default) is what every bank model, the target included, trains on")
     p.add_argument("--untuned", action="store_true",
                    help="leave the process as it starts (the CLI tunes it: core/tuning.py)")
     args = p.parse_args()
     tuned = False if args.untuned else all(tune_process().values())
+    torch.set_num_threads(args.threads)
     cfg = AuditConfig.from_dict(load_profile(args.profile))
     gen = torch.Generator().manual_seed(1)
     b = cfg.train.batch_size

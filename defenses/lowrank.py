@@ -10,9 +10,10 @@ subclass (adaptive EMA for gani, fixed C for directional) and weights w (eq. 6 o
     xi ~ N(0, (sigma lambda_p)^2), k x k        Algorithm 1 ("N(0, sigma lambda)", read as the std)
     Sigma_n = xi (.) w, w broadcast over columns (row i scaled by w_i)
     released = U_k (diag(S~) + Sigma_n) V_k^T   eqs. 5 and 7
-Tensors whose matricized shapes agree are stacked into one batched SVD, and tensors of one row
-(biases, norms' scales) take the rank-1 closed form of that SVD, all in one pass (the step-time bar
-of docs/architecture.md section 5); the result equals the per-tensor loop of Algorithm 1 (tests/test_gani.py).
+Tensors whose matricized shapes agree are stacked into one batched SVD, the elementwise work after it
+(clipping, weights, noise) runs once for all tensors of one rank, and tensors of one row (biases,
+norms' scales) take the rank-1 closed form of that SVD, all in one pass (the step-time bar of
+docs/architecture.md section 5); the result equals the per-tensor loop of Algorithm 1 (tests/test_gani.py).
 
 Ambiguities and the choices made (each switchable in `LowRankConfig`):
 - Shape of Sigma_n: Algorithm 1 draws xi in R^{k x k}, so `noise_shape="full"` (default) gives a
@@ -161,23 +162,28 @@ class LowRankDefense(Defense):
         z_of = dict(zip(names, torch.split(z.to(ref.device), per_tensor), strict=True))
 
         out: Grads = self._release_rows(grads, rows, lam, z_of) if rows else {}
-        for (m, n), members in groups.items():
-            u, s, vh = factors[(m, n)]  # (G, m, k), (G, k), (G, k, n)
-            k = s.shape[-1]
-            lam_g = torch.tensor([lam[p] for p in members], dtype=s.dtype, device=s.device)  # (G,)
-            s_clip = torch.minimum(s, lam_g[:, None])  # eq. 3: (G, k)
-            w = self.weights(s, s_clip)  # (G, k)
-            scale = self._noise_scale(lam_g)  # (G,)
+        by_rank: dict[int, list[tuple[int, int]]] = {}  # the elementwise work of all groups of one rank at once
+        for shape in groups:
+            by_rank.setdefault(factors[shape][1].shape[-1], []).append(shape)
+        for k, shapes_k in by_rank.items():
+            members = [p for shape in shapes_k for p in groups[shape]]
+            s = torch.cat([factors[shape][1] for shape in shapes_k])  # groups x (G, k) -> (P_k, k)
+            lam_g = torch.tensor([lam[p] for p in members], dtype=s.dtype, device=s.device)  # (P_k,)
+            s_clip = torch.minimum(s, lam_g[:, None])  # eq. 3: (P_k, k)
+            w = self.weights(s, s_clip)  # (P_k, k)
+            scale = self._noise_scale(lam_g)  # (P_k,)
             if cfg.noise_shape == "full":
-                xi = torch.stack([z_of[p].reshape(k, k) for p in members])  # G x (k*k,) -> (G, k, k)
-                sigma_n = xi * scale[:, None, None] * w[:, :, None]  # row i scaled by w_i: (G, k, k)
+                xi = torch.cat([z_of[p] for p in members]).reshape(-1, k, k)  # P_k x (k*k,) -> (P_k, k, k)
+                sigma_n = xi * scale[:, None, None] * w[:, :, None]  # row i scaled by w_i: (P_k, k, k)
             else:
-                xi = torch.stack([z_of[p] for p in members])  # G x (k,) -> (G, k)
-                sigma_n = torch.diag_embed(xi * scale[:, None] * w)  # (G, k) -> (G, k, k)
-            core = torch.diag_embed(s_clip) + sigma_n  # (G, k, k)
-            released = u @ core @ vh  # (G, m, k) @ (G, k, k) @ (G, k, n) -> (G, m, n)
-            for i, p in enumerate(members):
-                out[p] = released[i].reshape(grads[p].shape)  # (m, n) -> parameter shape
+                xi = torch.cat([z_of[p] for p in members]).reshape(-1, k)  # P_k x (k,) -> (P_k, k)
+                sigma_n = torch.diag_embed(xi * scale[:, None] * w)  # (P_k, k) -> (P_k, k, k)
+            cores = torch.split(torch.diag_embed(s_clip) + sigma_n, [len(groups[sh]) for sh in shapes_k])  # (G, k, k)
+            for shape, core in zip(shapes_k, cores, strict=True):
+                u, _, vh = factors[shape]  # (G, m, k), (G, k), (G, k, n)
+                released = u @ core @ vh  # (G, m, k) @ (G, k, k) @ (G, k, n) -> (G, m, n)
+                for i, p in enumerate(groups[shape]):
+                    out[p] = released[i].reshape(grads[p].shape)  # (m, n) -> parameter shape
         return {p: out[p] for p in names}
 
     def _noise_scale(self, lam: torch.Tensor | float) -> torch.Tensor | float:

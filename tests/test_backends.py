@@ -35,6 +35,10 @@ def _sleep_then_touch(context: str, seconds: float) -> float:
     return seconds
 
 
+def _threads(context: None, item: int) -> int:
+    return torch.get_num_threads()
+
+
 def test_backend_config_names_the_bad_value() -> None:
     with pytest.raises(ConfigError, match="BackendConfig.backend='slurm'"):
         BackendConfig(backend="slurm")
@@ -54,6 +58,20 @@ def test_local_map_keeps_item_order(workers: int) -> None:
     assert (pids == {os.getpid()}) == (workers == 1)  # inline with one worker, spawned processes otherwise
     with pytest.raises(TrainingDiverged, match="item -1"):
         backend.map(_task, 3, [1, -1], workers=workers)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_local_tasks_run_on_the_asked_threads_inline_or_in_a_pool(workers: int) -> None:
+    """A task's numbers depend on its thread count, so inline tasks get a worker's, not the caller's."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        backend = build_backend(BackendConfig())
+        assert backend.map(_threads, None, [0, 1], workers=workers) == [1, 1]
+        assert backend.map(_threads, None, [0], workers=workers, threads=2) == [2]
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
 
 
 def test_ray_backend_without_ray_exits_2_writing_nothing(tmp_path: Path, capsys, monkeypatch) -> None:

@@ -42,14 +42,34 @@ def test_parallel_bank_equals_sequential_and_is_cached(setup, tmp_path: Path) ->
     par = train_bank(recipe, windows, splits, val, cfg=BankConfig(n_models=3, workers=2),
                      cache=Cache(tmp_path / "b"))
     for a, b in zip(states(seq), states(par), strict=True):
-        # one thread per worker changes only the order of float reductions
+        # the parent trains on a worker's one thread: the same float reductions, the same models
         assert a.keys() == b.keys()
-        assert all(torch.allclose(a[k], b[k], rtol=1e-3, atol=1e-5) for k in a)
+        assert all(torch.equal(a[k], b[k]) for k in a)
     # distinct members and seeds give distinct models
     assert not torch.equal(states(seq)[0]["head.weight"], states(seq)[1]["head.weight"])
     again = train_bank(recipe, windows, splits, val, cfg=BankConfig(n_models=3, workers=1),
                        cache=Cache(tmp_path / "b"))
     assert all(m.from_cache for m in again) and not any(m.from_cache for m in seq)
+
+
+def test_a_resumed_bank_retrains_the_missing_model_exactly(setup, tmp_path: Path) -> None:
+    """One model missing trains in the parent, whose caller runs on more threads than a worker."""
+    windows, splits, recipe, val = setup
+    cfg = BankConfig(n_models=3, workers=2)
+    cold = states(train_bank(recipe, windows, splits, val, cfg=cfg, cache=Cache(tmp_path)))
+    files = sorted((tmp_path / "model").glob("*.pt"))
+    assert len(files) == 3
+    files[1].unlink()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        resumed = train_bank(recipe, windows, splits, val, cfg=cfg, cache=Cache(tmp_path))
+        assert torch.get_num_threads() == 2  # the caller's count comes back
+    finally:
+        torch.set_num_threads(threads)
+    assert sum(not m.from_cache for m in resumed) == 1
+    for a, b in zip(cold, states(resumed), strict=True):
+        assert all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_signals_are_each_models_loss_on_each_pool_window(setup, tmp_path: Path) -> None:

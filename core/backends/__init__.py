@@ -4,13 +4,13 @@ cluster). `BACKENDS` is the registry; `build_backend` makes one from its config.
 """
 from __future__ import annotations
 
-from core.backends.base import STATUS_LOGGER, Backend, BackendConfig, Task
+from core.backends.base import STATUS_LOGGER, Backend, BackendConfig, Task, torch_threads
 from core.backends.local import LocalBackend
 from core.backends.ray import RayBackend
 
 BACKENDS: dict[str, type[Backend]] = {cls.name: cls for cls in (LocalBackend, RayBackend)}
 
-__all__ = ["BACKENDS", "LOCAL", "STATUS_LOGGER", "Backend", "BackendConfig", "Task", "build_backend"]
+__all__ = ["BACKENDS", "LOCAL", "STATUS_LOGGER", "Backend", "BackendConfig", "Task", "build_backend", "torch_threads"]
 
 
 def build_backend(cfg: BackendConfig) -> Backend:

@@ -8,6 +8,7 @@ unordered as they finish (`imap_unordered`, for progress and status lines) or in
 from __future__ import annotations
 
 import abc
+import contextlib
 import dataclasses
 import logging
 from collections.abc import Callable, Iterator, Sequence
@@ -59,6 +60,18 @@ def worker_setup(threads: int, levels: dict[str, int]) -> None:
         logging.basicConfig(level=levels.get("", logging.WARNING), format="%(levelname)s %(name)s: %(message)s")
     for name, level in levels.items():
         logging.getLogger(name or None).setLevel(level)
+
+
+@contextlib.contextmanager
+def torch_threads(threads: int) -> Iterator[None]:
+    """Run the body on `threads` torch threads, then restore the caller's count. A task gives the same
+    numbers inline as in a worker only on the same thread count: it sets the order of float reductions."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(max(1, int(threads)))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def log_levels() -> dict[str, int]:

@@ -1,7 +1,8 @@
 """The local backend: tasks in this process, or in a pool of spawned processes on this machine.
 
 With `workers` > 1 and more than one item, a spawned multiprocessing pool runs them, one torch
-thread per process unless asked otherwise (a small ConvXformer uses a second thread poorly, two
+thread per process unless asked otherwise (inline tasks run on the same count, so that where a task
+ran never changes its numbers) (a small ConvXformer uses a second thread poorly, two
 processes well: bench/shadows.py). Spawn, not fork: forking after torch's thread pools have started
 can deadlock. Leaving the iteration early (an error, Ctrl-C) terminates the pool, so nothing is
 orphaned; finished tasks have already written their results to the cache.
@@ -12,7 +13,7 @@ import multiprocessing as mp
 from collections.abc import Iterator, Sequence
 from typing import Any
 
-from core.backends.base import Backend, Task, log_levels, worker_setup
+from core.backends.base import Backend, Task, log_levels, torch_threads, worker_setup
 
 _WORKER: dict[str, Any] = {}
 
@@ -32,9 +33,11 @@ class LocalBackend(Backend):
 
     def imap_unordered(self, task: Task, context: Any, items: Sequence[Any], *, workers: int,
                        threads: int = 1, job: bool = False) -> Iterator[tuple[int, Any]]:
-        if workers <= 1 or len(items) <= 1:  # inline: this process's threads, no pickling
+        if workers <= 1 or len(items) <= 1:  # inline, no pickling; a worker's thread count, a worker's numbers
             for i, item in enumerate(items):
-                yield i, task(context, item)
+                with torch_threads(threads):
+                    result = task(context, item)
+                yield i, result
             return
         ctx = mp.get_context("spawn")
         with ctx.Pool(min(workers, len(items)), initializer=_init,
