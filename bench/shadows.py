@@ -3,8 +3,9 @@
     python bench/shadows.py                  # smoke-sized data, K = 4, defense none
     python bench/shadows.py --profile default --k 4 --defense dpsgd --json
 
-The baseline is one model trained the ordinary way (one process, torch's default threads); the
-bank then trains K models with `--workers` processes of one thread each (attacks/bank.py). A ratio
+The baseline is one model trained the ordinary way (one process, torch's default threads, by
+`targets.train.train_model` directly: the bank itself trains every model on one thread); the bank
+then trains K models with `--workers` processes of one thread each (attacks/bank.py). A ratio
 below 1.0 means the bank uses the machine better than training the models one after another.
 Caching is off for both, so nothing is loaded instead of trained.
 
@@ -25,7 +26,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from attacks.bank import BankConfig, Recipe, train_bank  # noqa: E402
+from attacks.bank import BankConfig, Recipe, model_seed, train_bank  # noqa: E402
+from core.backends import torch_threads  # noqa: E402
 from core.cache import Cache  # noqa: E402
 from core.seeds import np_rng  # noqa: E402
 from core.tuning import tune_process  # noqa: E402
@@ -33,6 +35,7 @@ from pipeline.config import AuditConfig, load_profile  # noqa: E402
 from targets.data.sources import load_recordings  # noqa: E402
 from targets.data.splits import make_splits  # noqa: E402
 from targets.data.windows import build_windows  # noqa: E402
+from targets.train import train_model  # noqa: E402
 
 
 def main() -> int:
@@ -56,13 +59,18 @@ def main() -> int:
                     defense_settings=cfg.defense_settings.get(args.defense, {}), eps=1.0, delta=1e-5, seed=0)
     one_split = make_splits(windows.recordings, n_models=2, cfg=cfg.split, rng=np_rng(0, "splits"))
 
-    def one_model_s() -> float:
-        """Seconds per model of two trained one after another in this process, with its threads."""
+    def one_model_s(threads: int) -> float:
+        """Seconds per model of two trained one after another in this process, on `threads` threads."""
         start = time.perf_counter()
-        train_bank(recipe, windows, one_split, val_idx, cfg=BankConfig(n_models=2, workers=1), cache=Cache(None))
+        with torch_threads(threads):
+            for i in range(2):
+                train_model(model_cfg=recipe.model_cfg, train_cfg=recipe.train_cfg, windows=windows,
+                            train_idx=windows.windows_of(one_split.members(i)), val_idx=val_idx,
+                            defense_factory=recipe.build_defense, eps=recipe.eps, delta=recipe.delta,
+                            seed=model_seed(recipe.seed, i), cache=Cache(None))
         return (time.perf_counter() - start) / 2
 
-    t_one = one_model_s()
+    t_one = one_model_s(torch.get_num_threads())
     start = time.perf_counter()
     train_bank(recipe, windows, splits, val_idx, cfg=BankConfig(n_models=args.k, workers=args.workers),
                cache=Cache(None))
@@ -70,10 +78,7 @@ def main() -> int:
     ratio = t_bank / (args.k * t_one)
     out = {"ratio": ratio, "t_one_s": t_one, "t_bank_s": t_bank, "k": args.k}
     if args.floor:
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)
-        out["t_one_1thread_s"] = one_model_s()
-        torch.set_num_threads(threads)
+        out["t_one_1thread_s"] = one_model_s(1)
         out["floor"] = out["t_one_1thread_s"] / (args.workers * t_one)
     if args.json:
         print(json.dumps(out))
