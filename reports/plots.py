@@ -19,6 +19,7 @@ matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import seaborn as sns  # noqa: E402
+from matplotlib.ticker import LogFormatter  # noqa: E402
 
 from core.io import atomic_write  # noqa: E402
 from core.results import Row  # noqa: E402
@@ -178,6 +179,8 @@ def ate_eps_plot(rows: list[Row], path: Path) -> None:
     ax.set(xscale="log", yscale="log", xlabel="target eps", ylabel="ATE (m)",
            title=f"utility versus privacy (bars: {bars_are})")
     _eps_ticks(ax, series_eps=[e for c in series.values() for e in c["eps"]])
+    for set_formatter in (ax.yaxis.set_major_formatter, ax.yaxis.set_minor_formatter):
+        set_formatter(LogFormatter())  # metres as plain numbers (14, 20), not 1.4 x 10^1
     ax.legend(fontsize=7)
     _save(fig, path)
 

@@ -253,3 +253,6 @@ def test_the_ate_plot_draws_the_constant_speed_baseline_and_plain_eps_ticks(tmp_
     line = handles[labels.index("constant-speed baseline")]
     assert line.get_ydata()[0] == pytest.approx(20.5)  # the mean over every row's naive ATE
     assert [t.get_text() for t in ax.get_xticklabels()] == ["0.5", "1", "4"]
+    figures[-1].canvas.draw()  # tick labels are formatted at draw time
+    labels = [t.get_text() for t in ax.get_yticklabels(minor=True) + ax.get_yticklabels() if t.get_text()]
+    assert labels and all(x.replace(".", "", 1).isdigit() for x in labels), labels  # plain metres
