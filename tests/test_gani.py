@@ -19,6 +19,7 @@ PLAN = TrainingPlan(dataset_size=2000, batch_size=40, steps=200, eps=1.0, delta=
 SHAPES = {
     "a.w": (6, 4, 3), "a.b": (6,), "b.w": (6, 4, 3), "b.b": (6,), "c.w": (5, 20),
     "big.w": (40, 50), "gain": (), "d.w": (12, 3),
+    "e.w": (8, 6),  # rank 6 like a.w / b.w, another shape: groups of one rank share the elementwise pass
 }
 
 

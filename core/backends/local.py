@@ -1,9 +1,9 @@
 """The local backend: tasks in this process, or in a pool of spawned processes on this machine.
 
 With `workers` > 1 and more than one item, a spawned multiprocessing pool runs them, one torch
-thread per process unless asked otherwise (inline tasks run on the same count, so that where a task
-ran never changes its numbers) (a small ConvXformer uses a second thread poorly, two
-processes well: bench/shadows.py). Spawn, not fork: forking after torch's thread pools have started
+thread per process unless asked otherwise: a small ConvXformer uses a second thread poorly, two
+processes well (bench/shadows.py). Inline tasks run on the same count, so where a task ran never
+changes its numbers. Spawn, not fork: forking after torch's thread pools have started
 can deadlock. Leaving the iteration early (an error, Ctrl-C) terminates the pool, so nothing is
 orphaned; finished tasks have already written their results to the cache.
 """
