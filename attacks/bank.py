@@ -9,10 +9,10 @@ attack retrains nothing.
 
 Speed (docs/architecture.md section 5): a ConvXformer small enough for a CPU uses one core poorly,
 so the bank trains models in parallel worker processes, one thread each (`BankConfig.workers`).
-Workers write their models to the cache and the parent then loads them from it; a model the parent
-trains itself (one worker, or one model missing) trains on one thread as well, so a model is the
-same whether it was trained in a worker or in the parent, cold or on resume (the thread count sets
-the order of float reductions). `bench/shadows.py` measures the gain.
+Workers write their models to the cache and the parent then loads them from it. Every model trains
+on one thread: one missing model, or one worker, trains in a single spawned process unless the
+parent itself runs on one thread, so a model is the same cold or on resume, in a pool or alone
+(the thread count sets the order of float reductions). `bench/shadows.py` measures the gain.
 
 Signals (docs/methods.md section 2.1): the loss and the 2-D residual of every model on every window
 of the pool recordings, computed once in eval mode (no augmentation, no DropPath) and cached as
@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from core.backends import LOCAL, Backend, torch_threads
+from core.backends import LOCAL, Backend
 from core.cache import Cache, content_key
 from core.config import Config, require
 from core.device import device_kind
@@ -116,7 +116,7 @@ def train_bank(recipe: Recipe, windows: WindowSet, splits: Splits, val_idx: np.n
     """Train (or load) models 0..K-1; model i trains on the windows of `splits.members(i)`.
 
     Missing models train as backend tasks (local: `cfg.workers` processes, one thread each; Ray:
-    one task per model) and are then loaded from the cache; with one local worker they train here."""
+    one task per model) and are then loaded from the cache; here only if this process runs on one thread."""
     k = splits.keep.shape[0]
     if k != cfg.n_models:
         raise ValueError(f"splits hold {k} models, BankConfig.n_models={cfg.n_models}")
@@ -125,14 +125,12 @@ def train_bank(recipe: Recipe, windows: WindowSet, splits: Splits, val_idx: np.n
         have = [_train_one(recipe, windows, splits, val_idx, i, work_cache, False, cached_only=True)
                 for i in range(k)]
         missing = [i for i in range(k) if have[i] is None]
-        if backend.remote or (cfg.workers > 1 and len(missing) > 1):
+        if missing:  # on one thread each, in this process only if it runs on one (runs_inline)
             backend.map(_train_task, (recipe, windows, splits, val_idx, str(work_cache.root)), missing,
                         workers=cfg.workers, desc=f"models [{recipe.defense}]", progress=progress)
-        # Sequential, or loading what the workers cached: the same function, the same keys, and a
-        # worker's one thread, so a model does not depend on how many others were missing.
-        with torch_threads(1):
-            models = [have[i] or _train_one(recipe, windows, splits, val_idx, i, work_cache, progress)
-                      for i in range(k)]
+        # Loading what the tasks cached: the same function, the same keys.
+        models = [have[i] or _train_one(recipe, windows, splits, val_idx, i, work_cache, progress)
+                  for i in range(k)]
     # `from_cache` says whether the model existed before this call, not how the parent got it
     return [dataclasses.replace(m, from_cache=have[i] is not None) for i, m in enumerate(models)]
 

@@ -27,7 +27,6 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from attacks.bank import BankConfig, Recipe, model_seed, train_bank  # noqa: E402
-from core.backends import torch_threads  # noqa: E402
 from core.cache import Cache  # noqa: E402
 from core.seeds import np_rng  # noqa: E402
 from core.tuning import tune_process  # noqa: E402
@@ -59,18 +58,17 @@ def main() -> int:
                     defense_settings=cfg.defense_settings.get(args.defense, {}), eps=1.0, delta=1e-5, seed=0)
     one_split = make_splits(windows.recordings, n_models=2, cfg=cfg.split, rng=np_rng(0, "splits"))
 
-    def one_model_s(threads: int) -> float:
-        """Seconds per model of two trained one after another in this process, on `threads` threads."""
+    def one_model_s() -> float:
+        """Seconds per model of two trained one after another in this process, on its threads."""
         start = time.perf_counter()
-        with torch_threads(threads):
-            for i in range(2):
-                train_model(model_cfg=recipe.model_cfg, train_cfg=recipe.train_cfg, windows=windows,
-                            train_idx=windows.windows_of(one_split.members(i)), val_idx=val_idx,
-                            defense_factory=recipe.build_defense, eps=recipe.eps, delta=recipe.delta,
-                            seed=model_seed(recipe.seed, i), cache=Cache(None))
+        for i in range(2):
+            train_model(model_cfg=recipe.model_cfg, train_cfg=recipe.train_cfg, windows=windows,
+                        train_idx=windows.windows_of(one_split.members(i)), val_idx=val_idx,
+                        defense_factory=recipe.build_defense, eps=recipe.eps, delta=recipe.delta,
+                        seed=model_seed(recipe.seed, i), cache=Cache(None))
         return (time.perf_counter() - start) / 2
 
-    t_one = one_model_s(torch.get_num_threads())
+    t_one = one_model_s()
     start = time.perf_counter()
     train_bank(recipe, windows, splits, val_idx, cfg=BankConfig(n_models=args.k, workers=args.workers),
                cache=Cache(None))
@@ -78,7 +76,8 @@ def main() -> int:
     ratio = t_bank / (args.k * t_one)
     out = {"ratio": ratio, "t_one_s": t_one, "t_bank_s": t_bank, "k": args.k}
     if args.floor:
-        out["t_one_1thread_s"] = one_model_s(1)
+        torch.set_num_threads(1)  # last: it also leaves MKL's dynamic threading off (core/backends/base.py)
+        out["t_one_1thread_s"] = one_model_s()
         out["floor"] = out["t_one_1thread_s"] / (args.workers * t_one)
     if args.json:
         print(json.dumps(out))

@@ -58,7 +58,8 @@ def main() -> int:
                    help="leave the process as it starts (the CLI tunes it: core/tuning.py)")
     args = p.parse_args()
     tuned = False if args.untuned else all(tune_process().values())
-    torch.set_num_threads(args.threads)
+    if torch.get_num_threads() != args.threads:  # setting it also turns MKL's dynamic threading off
+        torch.set_num_threads(args.threads)
     cfg = AuditConfig.from_dict(load_profile(args.profile))
     gen = torch.Generator().manual_seed(1)
     b = cfg.train.batch_size

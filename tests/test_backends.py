@@ -35,8 +35,8 @@ def _sleep_then_touch(context: str, seconds: float) -> float:
     return seconds
 
 
-def _threads(context: None, item: int) -> int:
-    return torch.get_num_threads()
+def _threads(context: None, item: int) -> tuple[int, int]:
+    return torch.get_num_threads(), os.getpid()
 
 
 def test_backend_config_names_the_bad_value() -> None:
@@ -52,26 +52,25 @@ def test_backend_config_names_the_bad_value() -> None:
 @pytest.mark.parametrize("workers", [1, 2])
 def test_local_map_keeps_item_order(workers: int) -> None:
     backend = build_backend(BackendConfig())
-    out = backend.map(_task, 3, [5, 1, 4, 2], workers=workers)
+    here = torch.get_num_threads()  # a task on this process's thread count may run inline
+    out = backend.map(_task, 3, [5, 1, 4, 2], workers=workers, threads=here)
     assert [v for v, _ in out] == [15, 3, 12, 6]
     pids = {p for _, p in out}
     assert (pids == {os.getpid()}) == (workers == 1)  # inline with one worker, spawned processes otherwise
     with pytest.raises(TrainingDiverged, match="item -1"):
-        backend.map(_task, 3, [1, -1], workers=workers)
+        backend.map(_task, 3, [1, -1], workers=workers, threads=here)
 
 
-@pytest.mark.parametrize("workers", [1, 2])
-def test_local_tasks_run_on_the_asked_threads_inline_or_in_a_pool(workers: int) -> None:
-    """A task's numbers depend on its thread count, so inline tasks get a worker's, not the caller's."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(2)
-    try:
-        backend = build_backend(BackendConfig())
-        assert backend.map(_threads, None, [0, 1], workers=workers) == [1, 1]
-        assert backend.map(_threads, None, [0], workers=workers, threads=2) == [2]
-        assert torch.get_num_threads() == 2
-    finally:
-        torch.set_num_threads(before)
+def test_a_task_runs_inline_only_on_the_threads_it_asks_for() -> None:
+    """A task's numbers depend on its thread count; this process's is never changed for a task (it
+    would turn MKL's dynamic threading off), so a task asking for another count runs in a worker."""
+    here = torch.get_num_threads()
+    backend = build_backend(BackendConfig())
+    assert backend.map(_threads, None, [0], workers=1, threads=here) == [(here, os.getpid())]
+    (other,) = backend.map(_threads, None, [0], workers=1, threads=here + 1)
+    assert other[0] == here + 1 and other[1] != os.getpid()  # one spawned process
+    assert [t for t, _ in backend.map(_threads, None, [0, 1, 2], workers=2)] == [1, 1, 1]
+    assert torch.get_num_threads() == here
 
 
 def test_ray_backend_without_ray_exits_2_writing_nothing(tmp_path: Path, capsys, monkeypatch) -> None:

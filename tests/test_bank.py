@@ -53,7 +53,7 @@ def test_parallel_bank_equals_sequential_and_is_cached(setup, tmp_path: Path) ->
 
 
 def test_a_resumed_bank_retrains_the_missing_model_exactly(setup, tmp_path: Path) -> None:
-    """One model missing trains in the parent, whose caller runs on more threads than a worker."""
+    """One model missing trains on one thread too, though this process may run on more."""
     windows, splits, recipe, val = setup
     cfg = BankConfig(n_models=3, workers=2)
     cold = states(train_bank(recipe, windows, splits, val, cfg=cfg, cache=Cache(tmp_path)))
@@ -61,12 +61,8 @@ def test_a_resumed_bank_retrains_the_missing_model_exactly(setup, tmp_path: Path
     assert len(files) == 3
     files[1].unlink()
     threads = torch.get_num_threads()
-    torch.set_num_threads(2)
-    try:
-        resumed = train_bank(recipe, windows, splits, val, cfg=cfg, cache=Cache(tmp_path))
-        assert torch.get_num_threads() == 2  # the caller's count comes back
-    finally:
-        torch.set_num_threads(threads)
+    resumed = train_bank(recipe, windows, splits, val, cfg=cfg, cache=Cache(tmp_path))
+    assert torch.get_num_threads() == threads  # the parent's count is left alone
     assert sum(not m.from_cache for m in resumed) == 1
     for a, b in zip(cold, states(resumed), strict=True):
         assert all(torch.equal(a[k], b[k]) for k in a)

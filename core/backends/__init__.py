@@ -4,13 +4,13 @@ cluster). `BACKENDS` is the registry; `build_backend` makes one from its config.
 """
 from __future__ import annotations
 
-from core.backends.base import STATUS_LOGGER, Backend, BackendConfig, Task, torch_threads
+from core.backends.base import STATUS_LOGGER, Backend, BackendConfig, Task, runs_inline
 from core.backends.local import LocalBackend
 from core.backends.ray import RayBackend
 
 BACKENDS: dict[str, type[Backend]] = {cls.name: cls for cls in (LocalBackend, RayBackend)}
 
-__all__ = ["BACKENDS", "LOCAL", "STATUS_LOGGER", "Backend", "BackendConfig", "Task", "build_backend", "torch_threads"]
+__all__ = ["BACKENDS", "LOCAL", "STATUS_LOGGER", "Backend", "BackendConfig", "Task", "build_backend", "runs_inline"]
 
 
 def build_backend(cfg: BackendConfig) -> Backend:

@@ -8,7 +8,6 @@ unordered as they finish (`imap_unordered`, for progress and status lines) or in
 from __future__ import annotations
 
 import abc
-import contextlib
 import dataclasses
 import logging
 from collections.abc import Callable, Iterator, Sequence
@@ -62,16 +61,13 @@ def worker_setup(threads: int, levels: dict[str, int]) -> None:
         logging.getLogger(name or None).setLevel(level)
 
 
-@contextlib.contextmanager
-def torch_threads(threads: int) -> Iterator[None]:
-    """Run the body on `threads` torch threads, then restore the caller's count. A task gives the same
-    numbers inline as in a worker only on the same thread count: it sets the order of float reductions."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(max(1, int(threads)))
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
+def runs_inline(threads: int) -> bool:
+    """Whether a task asking for `threads` torch threads may run in this process: only on the count
+    it already has. A task's numbers depend on its thread count (it sets the order of float
+    reductions), and this process's count is not changed for it, because torch.set_num_threads also
+    switches MKL's dynamic threading off for the rest of the process, which made a two-thread
+    driver's later small matrix products about a quarter slower (docs/architecture.md section 5)."""
+    return torch.get_num_threads() == max(1, int(threads))
 
 
 def log_levels() -> dict[str, int]:
