@@ -163,8 +163,8 @@ class LowRankDefense(Defense):
 
         out: Grads = self._release_rows(grads, rows, lam, z_of) if rows else {}
         by_rank: dict[int, list[tuple[int, int]]] = {}  # the elementwise work of all groups of one rank at once
-        for shape in groups:
-            by_rank.setdefault(factors[shape][1].shape[-1], []).append(shape)
+        for shape, members in groups.items():
+            by_rank.setdefault(ranks[members[0]], []).append(shape)
         for k, shapes_k in by_rank.items():
             members = [p for shape in shapes_k for p in groups[shape]]
             s = torch.cat([factors[shape][1] for shape in shapes_k])  # groups x (G, k) -> (P_k, k)

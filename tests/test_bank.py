@@ -42,7 +42,7 @@ def test_parallel_bank_equals_sequential_and_is_cached(setup, tmp_path: Path) ->
     par = train_bank(recipe, windows, splits, val, cfg=BankConfig(n_models=3, workers=2),
                      cache=Cache(tmp_path / "b"))
     for a, b in zip(states(seq), states(par), strict=True):
-        # the parent trains on a worker's one thread: the same float reductions, the same models
+        # one worker trains on one thread too (spawned if need be): the same reductions, the same models
         assert a.keys() == b.keys()
         assert all(torch.equal(a[k], b[k]) for k in a)
     # distinct members and seeds give distinct models

@@ -34,6 +34,8 @@ class LocalBackend(Backend):
 
     def imap_unordered(self, task: Task, context: Any, items: Sequence[Any], *, workers: int,
                        threads: int = 1, job: bool = False) -> Iterator[tuple[int, Any]]:
+        if not items:  # nothing to run: no process to spawn
+            return
         if (workers <= 1 or len(items) <= 1) and runs_inline(threads):  # this process, no pickling
             for i, item in enumerate(items):
                 yield i, task(context, item)
