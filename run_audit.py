@@ -36,7 +36,7 @@ from pipeline.run import (
     start_run_dir,
     write_results,
 )
-from reports.table import status_line
+from reports.table import diverged_notes, status_line
 from targets.data.sources import check_source, load_recordings
 from targets.data.windows import build_windows
 
@@ -198,6 +198,8 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     write_results(out, rows, arrays)
     md, result = finish(rows, arrays, out, cfg, write_baseline_to=args.write_baseline, baseline=baseline)
+    for line in diverged_notes(rows):  # a result, not an error: the run goes on and exits 0
+        print(f"note: {line}", file=sys.stderr)
     return report(md, out, result, args)
 
 

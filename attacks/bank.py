@@ -35,6 +35,7 @@ from core.backends import LOCAL, Backend
 from core.cache import Cache, content_key
 from core.config import Config, require
 from core.device import device_kind
+from core.errors import TrainingDiverged
 from core.results import Measure
 from core.seeds import derive
 from defenses import Defense, TrainingPlan, build_defense, file_digest, load_plugins
@@ -42,7 +43,7 @@ from targets.data.splits import Splits
 from targets.data.windows import WindowSet
 from targets.grads import per_example_loss
 from targets.model import ModelConfig
-from targets.train import TrainConfig, TrainedModel, rotated_predict, train_model
+from targets.train import TrainConfig, TrainedModel, initial_model, rotated_predict, train_model
 
 log = logging.getLogger(__name__)
 
@@ -102,12 +103,34 @@ def _train_one(recipe: Recipe, windows: WindowSet, splits: Splits, val_idx: np.n
                        cached_only=cached_only, device=recipe.device)
 
 
-def _train_task(context: tuple, i: int) -> int:
-    """A backend task: train (and cache) model i; the parent loads it from the cache."""
+def initial_target(recipe: Recipe, windows: WindowSet, splits: Splits) -> TrainedModel:
+    """The target as its training starts (initial weights, planned defense, no history): what a job
+    whose bank diverged can still audit."""
+    return initial_model(model_cfg=recipe.model_cfg, train_cfg=recipe.train_cfg, windows=windows,
+                         train_idx=windows.windows_of(splits.members(0)), defense_factory=recipe.build_defense,
+                         eps=recipe.eps, delta=recipe.delta, seed=model_seed(recipe.seed, 0), device=recipe.device)
+
+
+def _train_task(context: tuple, i: int) -> TrainingDiverged | None:
+    """A backend task: train (and cache) model i; the parent loads it from the cache. A divergence is
+    returned, not raised, so that the other models still finish and the bank reports them all."""
     recipe, windows, splits, val_idx, root = context
     load_plugins(list(recipe.plugins))  # a fresh worker starts with the built-in defenses only
-    _train_one(recipe, windows, splits, val_idx, i, Cache(root), False)
-    return i
+    try:
+        _train_one(recipe, windows, splits, val_idx, i, Cache(root), False)
+    except TrainingDiverged as exc:
+        return exc
+    return None
+
+
+def bank_diverged(failed: list[TrainingDiverged], k: int) -> TrainingDiverged:
+    """One error for a bank with diverged models, led by the lowest-numbered one (the same whatever
+    order the tasks finished in): 'shadow 4 (first of 2 of 8 models)'."""
+    first = failed[0]
+    model = first.model if len(failed) == 1 else f"{first.model} (first of {len(failed)} of {k} models)"
+    listed = "; ".join(str(e) for e in failed)
+    return TrainingDiverged(f"{len(failed)} of {k} models diverged: {listed}", model, first.epoch, first.step,
+                            first.loss)
 
 
 def train_bank(recipe: Recipe, windows: WindowSet, splits: Splits, val_idx: np.ndarray, *,
@@ -126,8 +149,11 @@ def train_bank(recipe: Recipe, windows: WindowSet, splits: Splits, val_idx: np.n
                 for i in range(k)]
         missing = [i for i in range(k) if have[i] is None]
         if missing:  # on one thread each, in this process only if it runs on one (runs_inline)
-            backend.map(_train_task, (recipe, windows, splits, val_idx, str(work_cache.root)), missing,
-                        workers=cfg.workers, desc=f"models [{recipe.defense}]", progress=progress)
+            done = backend.map(_train_task, (recipe, windows, splits, val_idx, str(work_cache.root)), missing,
+                               workers=cfg.workers, desc=f"models [{recipe.defense}]", progress=progress)
+            failed = [e for e in done if e is not None]  # in model order
+            if failed:
+                raise bank_diverged(failed, k)
         # Loading what the tasks cached: the same function, the same keys.
         models = [have[i] or _train_one(recipe, windows, splits, val_idx, i, work_cache, progress)
                   for i in range(k)]

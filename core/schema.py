@@ -41,6 +41,7 @@ def phase_metric(phase: str) -> str:
 # -- (component, metric) pairs read outside their producer --------------------------------------------
 JOB_FROM_CACHE = (RUN, "job_from_cache")
 WALL_S = (RUN, "wall_s")
+DIVERGED = (RUN, "diverged")  # text: which model's training diverged, and where (the job still reports)
 STEP_CLAIM = (AUDIT_STEP, "eps_claimed")
 STEP_BOUND = (AUDIT_STEP, "eps_lb")
 ONERUN_CLAIM = (AUDIT_ONERUN, "eps_claimed")
@@ -110,6 +111,7 @@ SOURCES: dict[str, tuple[str, str]] = {
     "ate_naive": ATE_NAIVE,
     "model": (RUN, "model"),
     "wall_s": WALL_S,
+    "diverged": DIVERGED,
 }
 COLUMNS = ["defense", "eps_target", "delta", "guarantee", "privacy_unit", "eps_claimed", "eps_step_claimed",
            "eps_lb_onerun", "eps_lb_onerun_max", "eps_lb_step", "eps_lb_step_max", "eps_lb_step_gdp",
@@ -118,7 +120,8 @@ COLUMNS = ["defense", "eps_target", "delta", "guarantee", "privacy_unit", "eps_c
            "mia_tpr_01pct", "mia_fpr_min", "mia_nonmembers", "mia_nonmember_recordings", "gia_attack",
            "gia_similarity", "gia_success", "gia_success_lo", "gia_success_hi", "gia_n", "tra_success",
            "tra_success_lo", "tra_success_hi", "tra_advantage", "tra_advantage_lo", "tra_advantage_hi", "tra_n",
-           "tra_p", "ate", "ate_sd", "ate_euclid", "rte", "vel_rmse", "seeds", "wall_s", "ate_naive", "model"]
+           "tra_p", "ate", "ate_sd", "ate_euclid", "rte", "vel_rmse", "seeds", "wall_s", "ate_naive", "model",
+           "diverged"]
 FRACTIONS = {"mia_success", "mia_success_lo", "mia_success_hi", "mia_tpr_1pct", "mia_tpr_1pct_lo",
              "mia_tpr_1pct_hi", "mia_tpr_01pct", "mia_fpr_min", "gia_success", "gia_success_lo", "gia_success_hi",
              "tra_success", "tra_success_lo", "tra_success_hi", "tra_advantage", "tra_advantage_lo",

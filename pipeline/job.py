@@ -3,7 +3,8 @@
 `run_job` returns the job's result rows and plot arrays, from the finished-job cache when this
 exact job (`pipeline.config.job_key`) has run before; otherwise `run_defense` trains (or loads) the
 bank under the defense, measures utility, states the guarantee and runs each configured attack
-family through its entry point (pipeline/families.py).
+family through its entry point (pipeline/families.py). A training that diverges gives a row that
+says so (`diverged_bank`; README, column `diverged`), cached like any other.
 """
 from __future__ import annotations
 
@@ -13,21 +14,23 @@ from typing import Any
 
 import numpy as np
 
-from attacks.bank import Bank, Recipe, train_bank
+from attacks.bank import Bank, Recipe, initial_target, train_bank
 from core import schema
 from core.arrays import pack, unpack
 from core.backends import LOCAL, STATUS_LOGGER, Backend
 from core.cache import Cache
+from core.errors import TrainingDiverged
 from core.results import Measure, Row
 from core.seeds import np_rng
+from defenses import Defense
 from pipeline.config import ATTACK_FAMILIES, AuditConfig, job_key
 from pipeline.families import FAMILIES
 from targets.data.sources import mean_speed
-from targets.data.splits import make_splits
+from targets.data.splits import Splits, make_splits
 from targets.data.windows import WindowSet
 from targets.evaluate import METRICS, evaluate_utility, mean_metrics, per_recording
 from targets.model import count_parameters
-from targets.train import predict
+from targets.train import TrainedModel, predict
 
 status = logging.getLogger(STATUS_LOGGER)  # one line per phase (the CLI shows it)
 GUARANTEE_FIELDS = ("kind", "epsilon", "delta", "privacy_unit", "accountant", "sampler")
@@ -67,11 +70,33 @@ def bank_utility(models: list, windows: WindowSet, test: np.ndarray, target: dic
     return out
 
 
+def claim_measures(defense: Defense) -> list[Measure]:
+    """The defense's claim as data: its guarantee's fields and its per-step epsilon."""
+    g = defense.guarantee()
+    return ([Measure(schema.GUARANTEE, k, getattr(g, k)) for k in GUARANTEE_FIELDS]
+            + [Measure(schema.GUARANTEE, "per_step_epsilon", defense.per_step_claim())])
+
+
+def plan_measures(cfg: AuditConfig, target: TrainedModel, train_idx: np.ndarray, n_test: int) -> list[Measure]:
+    """What the target is and how it is (or was to be) trained: model size, windows, steps, units."""
+    n_params = count_parameters(target.model)
+    return [Measure(schema.RUN, "model", f"{cfg.model.variant} ({n_params / 1e6:.2f}M)"),
+            Measure(schema.RUN, "n_params", n_params), Measure(schema.RUN, "n_models", cfg.bank.n_models),
+            Measure(schema.RUN, "n_train_windows", len(train_idx)),
+            Measure(schema.RUN, "n_test_recordings", n_test),
+            Measure(schema.RUN, "steps", target.plan.steps),
+            Measure(schema.RUN, "plan_unit", target.plan.unit),  # what the next two count
+            Measure(schema.RUN, "plan_units", target.plan.dataset_size),
+            Measure(schema.RUN, "plan_units_per_step", target.plan.batch_size)]
+
+
 def run_defense(cfg: AuditConfig, name: str, eps: float | None, seed: int, windows: WindowSet, *,
                 cache: Cache, progress: bool, backend: Backend = LOCAL) -> tuple[list[Row], dict[str, Any]]:
     """Train the bank under one (defense, eps) with run seed `seed`, measure utility, run the attacks.
 
-    Returns the result rows and the arrays the plots need (ROC curves, sample trajectories).
+    Returns the result rows and the arrays the plots need (ROC curves, sample trajectories). A
+    training that diverges is a result, not a crash: a bank that diverges gives the row of
+    `diverged_bank`; an attack's own model that diverges leaves that family's columns empty and says so.
     """
     start = time.perf_counter()
     splits = make_splits(windows.recordings, n_models=cfg.bank.n_models, cfg=cfg.split,
@@ -81,8 +106,14 @@ def run_defense(cfg: AuditConfig, name: str, eps: float | None, seed: int, windo
     recipe = recipe_of(cfg, name, eps, seed)
     label = f"{name} eps={eps} seed {seed}" if eps is not None else f"{name} seed {seed}"
     status.info("[%s] bank: %d models", label, cfg.bank.n_models)
-    models = train_bank(recipe, windows, splits, val_idx, cfg=cfg.bank, cache=cache, progress=progress,
-                        backend=backend)
+    try:
+        models = train_bank(recipe, windows, splits, val_idx, cfg=cfg.bank, cache=cache, progress=progress,
+                            backend=backend)
+    except TrainingDiverged as exc:
+        status.info("[%s] training diverged: %s", label, exc.where)
+        out = diverged_bank(cfg, recipe, windows, splits, exc, label)
+        out.append(Measure(*schema.WALL_S, time.perf_counter() - start, "s"))
+        return [m.row(defense=name, eps_target=eps, seed=seed) for m in out], {}
     phases = {"bank": time.perf_counter() - start}  # phase -> wall seconds of this row (the breakdown)
     status.info("[%s] bank done in %.0f s (%d from cache)", label, phases["bank"], sum(m.from_cache for m in models))
     bank = Bank(recipe=recipe, windows=windows, splits=splits, val_idx=val_idx, models=models, cache=cache,
@@ -94,33 +125,49 @@ def run_defense(cfg: AuditConfig, name: str, eps: float | None, seed: int, windo
            for m in METRICS]
     out += [Measure(schema.UTILITY_NAIVE, m, utility["naive"][m]) for m in METRICS]
     out += bank_utility(models, windows, splits.test, utility["model"])
-    g = target.defense.guarantee()
-    out += [Measure(schema.GUARANTEE, k, getattr(g, k)) for k in GUARANTEE_FIELDS]
-    out.append(Measure(schema.GUARANTEE, "per_step_epsilon", target.defense.per_step_claim()))
+    out += claim_measures(target.defense)
     arrays: dict[str, Any] = {schema.ARRAY_TRAJECTORY: utility["example"]}
     phases["utility"] = time.perf_counter() - start - sum(phases.values())
+    diverged = []
     for family in (f for f in ATTACK_FAMILIES if f in cfg.run.attacks):  # the families' fixed order
         entry = FAMILIES[family]
         began = time.perf_counter()
         status.info("[%s] %s ...", label, family)
-        found = entry.run(bank, getattr(cfg, entry.section))
+        try:
+            found = entry.run(bank, getattr(cfg, entry.section))
+        except TrainingDiverged as exc:  # an attack's own model (the one-run audit's): the rest still stands
+            status.info("[%s] %s: training diverged: %s", label, family, exc.where)
+            diverged.append(f"{family}: {exc.where}")
+            continue
         phases[family] = time.perf_counter() - began
         status.info("[%s] %s done in %.0f s", label, family, phases[family])
         out += found.measures
         arrays.update(found.arrays)
     out += [Measure(schema.RUN, schema.phase_metric(p), v, "s") for p, v in phases.items()]
     out.append(Measure(schema.RUN, schema.phase_metric("target_training"), target.train_s, "s"))
-    n_params = count_parameters(target.model)
-    out += [Measure(schema.RUN, "model", f"{cfg.model.variant} ({n_params / 1e6:.2f}M)"),
-            Measure(schema.RUN, "n_params", n_params), Measure(schema.RUN, "n_models", len(models)),
-            Measure(schema.RUN, "n_train_windows", len(train_idx)),
-            Measure(schema.RUN, "n_test_recordings", len(splits.test)),
-            Measure(schema.RUN, "steps", target.plan.steps),
-            Measure(schema.RUN, "plan_unit", target.plan.unit),  # what the next two count
-            Measure(schema.RUN, "plan_units", target.plan.dataset_size),
-            Measure(schema.RUN, "plan_units_per_step", target.plan.batch_size),
-            Measure(schema.RUN, "final_train_loss", target.history[-1]["train_loss"]),
+    out += plan_measures(cfg, target, train_idx, len(splits.test))
+    out += [Measure(schema.RUN, "final_train_loss", target.history[-1]["train_loss"]),
             Measure(schema.RUN, "final_val_loss", target.history[-1]["val_loss"]),
             Measure(schema.RUN, "models_from_cache", float(sum(m.from_cache for m in models))),
             Measure(*schema.WALL_S, time.perf_counter() - start, "s")]
+    out += [Measure(*schema.DIVERGED, "; ".join(diverged))] if diverged else []
     return [m.row(defense=name, eps_target=eps, seed=seed) for m in out], arrays
+
+
+def diverged_bank(cfg: AuditConfig, recipe: Recipe, windows: WindowSet, splits: Splits, exc: TrainingDiverged,
+                  label: str) -> list[Measure]:
+    """The row of a job whose bank diverged: where it diverged, the claim, the plan, and what the
+    families can measure on the untrained target (the step audit, at the initial weights). No
+    utility and no attack: there is no trained model to measure."""
+    target = initial_target(recipe, windows, splits)
+    train_idx = windows.windows_of(splits.members(0))
+    out = [*claim_measures(target.defense), *plan_measures(cfg, target, train_idx, len(splits.test))]
+    ran = []
+    for family in (f for f in ATTACK_FAMILIES if f in cfg.run.attacks):
+        entry = FAMILIES[family]
+        if entry.untrained is not None:
+            status.info("[%s] %s on the initial weights ...", label, family)
+            out += entry.untrained(target, recipe, windows, train_idx, getattr(cfg, entry.section)).measures
+            ran.append(family)
+    note = f"; {', '.join(ran)} on the initial weights" if ran else ""
+    return [Measure(*schema.DIVERGED, exc.where + note), *out]

@@ -1,7 +1,8 @@
 """PNG plots of a run (README, "Every run writes one folder"), drawn from numbers the attacks already computed.
 
 `write_plots(rows, arrays, out_dir)`: ROC curves per defense (log-log), ATE and the headline MIA AUC
-versus eps (window-level defenses solid, recording- or subject-level ones dashed), claimed versus
+versus eps (window-level defenses solid, recording- or subject-level ones dashed; an x at the top
+where a training diverged), claimed versus
 audited eps, a sample held-out trajectory (truth versus prediction), a reconstructed window against
 its truth, a recovered trajectory segment with its gaps.
 `arrays[(defense, eps)]` holds the curves and examples of one row; `rows` are the results rows.
@@ -31,6 +32,7 @@ from core.schema import (  # noqa: E402
     ATE,
     ATE_NAIVE,
     ATE_SD,
+    DIVERGED,
     MIA_AUC,
     MIA_AUC_HI,
     MIA_AUC_LO,
@@ -178,11 +180,26 @@ def ate_eps_plot(rows: list[Row], path: Path) -> None:
         ax.axhline(float(np.mean(naive)), color="grey", ls="-.", label="constant-speed baseline")
     ax.set(xscale="log", yscale="log", xlabel="target eps", ylabel="ATE (m)",
            title=f"utility versus privacy (bars: {bars_are})")
-    _eps_ticks(ax, series_eps=[e for c in series.values() for e in c["eps"]])
+    lost = _mark_diverged(ax, rows, ATE)
+    _eps_ticks(ax, series_eps=[e for c in series.values() for e in c["eps"]] + lost)
     for set_formatter in (ax.yaxis.set_major_formatter, ax.yaxis.set_minor_formatter):
         set_formatter(LogFormatter())  # metres as plain numbers (14, 20), not 1.4 x 10^1
     ax.legend(fontsize=7)
     _save(fig, path)
+
+
+def _mark_diverged(ax: plt.Axes, rows: list[Row], source: tuple[str, str]) -> list[float]:
+    """An x at the top of the plot where a (defense, eps) has no value for `source` because its
+    training diverged; returns those eps (the ticks must show them)."""
+    measured = _per_seed(rows, source)
+    lost = sorted({(r.defense, float(r.eps_target)) for r in rows if (r.component, r.metric) == DIVERGED
+                   and r.eps_target is not None and (r.defense, r.eps_target) not in measured})
+    for i, (d, e) in enumerate(lost):
+        ax.plot([e], [0.96], marker="x", color="k", ms=8, ls="none", transform=ax.get_xaxis_transform(),
+                label="training diverged" if i == 0 else None)
+        ax.annotate(d, (e, 0.96), xycoords=ax.get_xaxis_transform(), xytext=(4, -3), textcoords="offset points",
+                    fontsize=7)
+    return [e for _, e in lost]
 
 
 def _eps_ticks(ax: plt.Axes, *, series_eps: list[float]) -> None:
@@ -218,7 +235,8 @@ def mia_eps_plot(rows: list[Row], path: Path) -> None:
     ax.axhline(0.5, color="grey", lw=0.8, label="chance")
     ax.set(xscale="log", xlabel="target eps", ylabel="headline MIA AUC",
            title="membership inference versus privacy (95% intervals)")
-    _eps_ticks(ax, series_eps=[e for pts in _curves(auc).values() for e, _ in pts])
+    lost = _mark_diverged(ax, rows, MIA_AUC)
+    _eps_ticks(ax, series_eps=[e for pts in _curves(auc).values() for e, _ in pts] + lost)
     ax.legend(fontsize=7)
     _save(fig, path)
 

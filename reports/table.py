@@ -3,7 +3,8 @@
 `core.schema.COLUMNS` fixes the CSV schema; `core.schema.SOURCES` names the (component, metric) row
 each measured column comes from. Rows of several seeds are averaged (with a `_std` column when
 there is more than one seed).
-Columns whose attack has not run are left empty, never filled with a guess.
+Columns whose attack has not run are left empty, never filled with a guess; a row whose training
+diverged says where in its `diverged` column, and its unmeasured columns stay empty.
 """
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from pathlib import Path
 
 from core.io import atomic_write_text
 from core.results import Row
-from core.schema import COLUMNS, FRACTIONS, INTERVALS, RESOLVED_BY, SOURCES
+from core.schema import COLUMNS, DIVERGED, FRACTIONS, INTERVALS, RESOLVED_BY, SOURCES
 from reports.paper import PAPER_EPS, PAPER_LABELS, PAPER_ROWS
 
 Cell = float | str | None
@@ -88,7 +89,7 @@ SUMMARY = ["defense", "eps_target", "guarantee", "eps_claimed", "eps_step_claime
            "verdict_onerun", "mia_attack", "mia_success", "mia_auc", "mia_tpr_1pct", "mia_fpr_min",
            "mia_nonmembers", "mia_nonmember_recordings", "gia_attack", "gia_similarity", "gia_success", "gia_n",
            "tra_success", "tra_advantage", "tra_p", "tra_n", "ate", "ate_sd", "ate_euclid", "ate_naive", "rte",
-           "vel_rmse", "model"]
+           "vel_rmse", "model", "diverged"]
 # settings and ceilings, not measurements: no spread shown
 NO_STD = {"eps_target", "eps_claimed", "eps_step_claimed", "eps_lb_step_max", "eps_lb_onerun_max", "wall_s",
           "mia_fpr_min", "mia_nonmembers", "mia_nonmember_recordings", "gia_n", "tra_n"}
@@ -161,7 +162,7 @@ def write_tables(rows: list[Row], out_dir: str | Path) -> str:
 
 
 STATUS = ["privacy_unit", "verdict_step", "verdict_onerun", "mia_auc", "gia_success", "tra_advantage", "tra_p",
-          "ate", "wall_s"]
+          "ate", "wall_s", "diverged"]
 
 
 def status_line(rows: list[Row]) -> str:
@@ -171,3 +172,9 @@ def status_line(rows: list[Row]) -> str:
     seeds = sorted({r.seed for r in rows})
     cells = [f"{c} {_cell(row, c)}{' %' if c in FRACTIONS else ''}" for c in STATUS if row.get(c) is not None]
     return f"done {row_label(str(row['defense']), row['eps_target'])} (seed {seeds[0]}): " + ", ".join(cells)
+
+
+def diverged_notes(rows: list[Row]) -> list[str]:
+    """One line per row whose training diverged: 'gani eps=0.5 (seed 0): training diverged: ...'."""
+    return [f"{row_label(r.defense, r.eps_target)} (seed {r.seed}): training diverged: {r.value}"
+            for r in rows if (r.component, r.metric) == DIVERGED]

@@ -186,6 +186,37 @@ def _on_cpu(state: dict) -> dict:
             for k, v in state.items()}
 
 
+def _planned(train_cfg: TrainConfig, windows: WindowSet, train_idx: np.ndarray, defense_factory: DefenseFactory,
+             eps: float | None, delta: float, n_extra: int) -> tuple[TrainingPlan, Defense, np.ndarray | None]:
+    """The plan, its defense, and each window's unit (None unless the defense samples units): a
+    defense that samples units is re-planned in them, each extra example a unit of its own."""
+    plan = make_plan(train_cfg, n_train=len(train_idx) + n_extra, eps=eps, delta=delta)
+    defense = defense_factory(plan)
+    sampling = defense.unit_sampling()
+    if sampling is None:
+        return plan, defense, None
+    units = unit_ids(windows, train_idx, sampling.unit)  # (n,) in 0..U-1
+    n_units = (int(units.max()) + 1 if len(units) else 0) + n_extra
+    plan = make_unit_plan(sampling, steps=plan.steps, n_units=n_units, eps=eps, delta=delta)
+    return plan, defense_factory(plan), units
+
+
+def _initial_weights(model_cfg: ModelConfig, defense: Defense, seed: int, device: str) -> ConvXformer:
+    model = build_model(model_cfg, generator=torch_gen(seed, "init")).to(device)  # the same init on every device
+    defense.check_model(model)
+    return model
+
+
+def initial_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: WindowSet, train_idx: np.ndarray,
+                  defense_factory: DefenseFactory, eps: float | None, delta: float, seed: int,
+                  device: str = "cpu") -> TrainedModel:
+    """What `train_model` starts from: the initial weights, the planned defense in its initial state,
+    the plan; no history. What can still be audited when a training diverges (pipeline/job.py)."""
+    plan, defense, _ = _planned(train_cfg, windows, train_idx, defense_factory, eps, delta, 0)
+    return TrainedModel(_initial_weights(model_cfg, defense, seed, device), defense, plan, [], {}, {},
+                        from_cache=False)
+
+
 def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: WindowSet,
                 train_idx: np.ndarray, val_idx: np.ndarray, defense_factory: DefenseFactory,
                 eps: float | None, delta: float, seed: int, cache: Cache, label: str = "model",
@@ -200,17 +231,12 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
     from a generator on the device. A non-CPU device is part of the cache key.
     """
     n_extra = probe.n_examples if probe is not None else 0
-    plan = make_plan(train_cfg, n_train=len(train_idx) + n_extra, eps=eps, delta=delta)
-    defense = defense_factory(plan)
+    plan, defense, units = _planned(train_cfg, windows, train_idx, defense_factory, eps, delta, n_extra)
+    model = _initial_weights(model_cfg, defense, seed, device)
     sampling = defense.unit_sampling()
-    if sampling is not None:  # re-plan in units; each extra example is a unit of its own
-        units = unit_ids(windows, train_idx, sampling.unit)  # (n,) in 0..U-1
+    if units is not None:
         n_real_units = int(units.max()) + 1 if len(units) else 0
-        plan = make_unit_plan(sampling, steps=plan.steps, n_units=n_real_units + n_extra, eps=eps, delta=delta)
-        defense = defense_factory(plan)
         members = unit_members(units)
-    model = build_model(model_cfg, generator=torch_gen(seed, "init")).to(device)  # the same init on every device
-    defense.check_model(model)
     key = content_key({
         "model": model_cfg.to_dict(), "train": train_cfg.to_dict(), "defense": defense.name,
         "defense_cfg": defense.config.to_dict(), "plan": plan.to_dict(), "data": windows.digest,
@@ -267,7 +293,8 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
             if not torch.isfinite(loss):
                 raise TrainingDiverged(
                     f"training loss became {float(loss)} at epoch {epoch + 1}, step {step + 1} "
-                    f"({label}, defense {defense.name}); lower train.lr or check the data")
+                    f"({label}, defense {defense.name}); lower train.lr or check the data",
+                    label, epoch + 1, step + 1, float(loss))
             total += float(loss) * len(picked)
             count += len(picked)
         val = mean_loss(model, windows, val_idx, batch=train_cfg.eval_batch) if len(val_idx) else total / max(count, 1)

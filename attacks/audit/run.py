@@ -177,12 +177,19 @@ def white_box_audit(recipe: Recipe, windows: WindowSet, train_idx: np.ndarray, v
 ONE_RUN = {"whitebox": white_box_audit, "blackbox": one_run_audit}
 
 
+def step_family(target: TrainedModel, recipe: Recipe, windows: WindowSet, train_idx: np.ndarray,
+                cfg: AuditRunConfig) -> FamilyResult:
+    """The step audit alone ('audit.step'), on any state of the target: all that runs when the bank
+    diverged, on the target's initial weights (a DP claim holds at every weights)."""
+    began = time.perf_counter()
+    out = [Measure(schema.AUDIT_STEP, k, v) for k, v in step_audit(target, recipe, windows, train_idx, cfg).items()]
+    out.append(Measure(schema.AUDIT_STEP, "wall_s", time.perf_counter() - began, "s"))
+    return FamilyResult(out)
+
+
 def run_family(bank: Bank, cfg: AuditRunConfig) -> FamilyResult:
     """The step audit ('audit.step') and, unless disabled, the one-run audit ('audit.onerun')."""
-    began = time.perf_counter()
-    out = [Measure(schema.AUDIT_STEP, k, v)
-           for k, v in step_audit(bank.target, bank.recipe, bank.windows, bank.train_idx, cfg).items()]
-    out.append(Measure(schema.AUDIT_STEP, "wall_s", time.perf_counter() - began, "s"))
+    out = step_family(bank.target, bank.recipe, bank.windows, bank.train_idx, cfg).measures
     if cfg.onerun_canaries:
         began = time.perf_counter()
         heldout = bank.windows.windows_of(bank.splits.test)

@@ -1,0 +1,139 @@
+"""A training that diverges is a result: the bank reports every diverged model, led by the lowest-
+numbered one; the job becomes a row that says where, states the claim, and audits the step on the
+initial weights; the table, the notes and the plots mark it; an attack family whose own model diverges
+leaves the rest of the row standing."""
+from __future__ import annotations
+
+import csv
+import json
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import defenses
+import run_audit
+from attacks.bank import bank_diverged
+from core import schema
+from core.errors import TrainingDiverged
+from core.results import Row
+from defenses import DEFENSES
+from pipeline.families import FAMILIES, Family
+from reports.plots import _mark_diverged, ate_eps_plot, mia_eps_plot, plt
+from reports.table import build_table, diverged_notes, to_markdown
+
+PLUGIN = Path(__file__).parent / "plugins" / "diverging.py"
+LIGHT = ("--shadows", "2", "--set", "audit.onerun_canaries=0", "--set", "audit.step.slow_trials=300")
+
+
+@pytest.fixture(autouse=True)
+def registry():
+    """Each test starts from the built-in registry and leaves it so."""
+    saved, files = dict(DEFENSES), dict(defenses._PLUGIN_FILES)
+    yield
+    DEFENSES.clear()
+    DEFENSES.update(saved)
+    defenses._PLUGIN_FILES.clear()
+    defenses._PLUGIN_FILES.update(files)
+
+
+def smoke(tmp_path: Path, *args: str) -> tuple[int, Path]:
+    out = tmp_path / "run"
+    return run_audit.main(["--profile", "smoke", "--quiet", "--out", str(out), "--cache", str(tmp_path / "cache"),
+                           *args]), out
+
+
+def table(out: Path) -> list[dict[str, str]]:
+    with open(out / "table.csv") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_the_error_keeps_where_it_diverged_across_processes() -> None:
+    exc = TrainingDiverged("loss nan", "shadow 4", 5, 115, float("nan"))
+    back = pickle.loads(pickle.dumps(exc))
+    assert type(back) is TrainingDiverged and str(back) == "loss nan"
+    assert (back.model, back.epoch, back.step) == ("shadow 4", 5, 115) and np.isnan(back.loss)
+    assert back.where == "shadow 4 at epoch 5, step 115 (loss nan)"
+
+
+def test_the_bank_error_is_led_by_the_lowest_numbered_model() -> None:
+    failed = [TrainingDiverged("a", "shadow 2", 3, 7, float("inf")), TrainingDiverged("b", "shadow 5", 1, 2)]
+    exc = bank_diverged(failed, 8)
+    assert exc.where == "shadow 2 (first of 2 of 8 models) at epoch 3, step 7 (loss inf)"
+    assert str(exc).startswith("2 of 8 models diverged: a; b")
+    assert bank_diverged(failed[1:], 8).where == "shadow 5 at epoch 1, step 2 (loss nan)"
+
+
+def test_a_diverged_bank_is_a_row_with_its_claim_and_step_audit(tmp_path: Path, capsys) -> None:
+    code, out = smoke(tmp_path, "--plugin", str(PLUGIN), "--defense", "diverging-dpsgd", "--eps", "1",
+                      "--attacks", "mia,audit", *LIGHT)
+    err = capsys.readouterr().err
+    assert code == 0, err
+    (row,) = table(out)
+    # both models release NaN at their second step, so the loss is NaN at the third; the target (model 0) leads
+    assert row["diverged"] == ("target (first of 2 of 2 models) at epoch 1, step 3 (loss nan); "
+                               "audit on the initial weights")
+    assert "note: diverging-dpsgd eps=1 (seed 0): training diverged: target (first of 2" in err
+    assert row["guarantee"] == "(eps,delta)-DP" and 0.9 < float(row["eps_claimed"]) <= 1.0
+    assert row["eps_lb_step"] != "" and row["verdict_step"] in ("not refuted", "inconclusive")
+    for col in ("ate", "mia_auc", "eps_lb_onerun"):  # nothing trained to measure
+        assert row[col] == "", col
+    assert "target (first of 2 of 2 models) at epoch 1, step 3" in (out / "table.md").read_text()
+    assert not list((tmp_path / "cache" / "model").glob("*.pt"))  # a diverged model is never cached
+    # the row is the job's result: a re-run takes it from the cache, unchanged
+    code, _ = smoke(tmp_path, "--plugin", str(PLUGIN), "--defense", "diverging-dpsgd", "--eps", "1",
+                    "--attacks", "mia,audit", *LIGHT)
+    assert code == 0 and table(out) == [row]
+    rows = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
+    assert [r["value"] for r in rows if (r["component"], r["metric"]) == schema.JOB_FROM_CACHE] == [1.0]
+
+
+def test_a_family_whose_own_model_diverges_leaves_the_rest_of_the_row(tmp_path: Path, monkeypatch) -> None:
+    def diverges(bank, cfg):
+        raise TrainingDiverged("boom", "audit", 2, 9, float("nan"))
+
+    monkeypatch.setitem(FAMILIES, "tra", Family(diverges, "tra"))
+    code, out = smoke(tmp_path, "--defense", "none", "--attacks", "tra,audit", *LIGHT)
+    assert code == 0
+    (row,) = table(out)
+    assert row["diverged"] == "tra: audit at epoch 2, step 9 (loss nan)"
+    assert row["ate"] != "" and row["eps_lb_step"] != "" and row["tra_success"] == ""
+
+
+def grid_rows(diverged: tuple[str, float]) -> list[Row]:
+    """Two defenses at eps 1, 2, 4 with an ATE and an AUC, except where `diverged` has only its note."""
+    def row(d: str, e: float, source: tuple[str, str], value: float | str) -> Row:
+        return Row(defense=d, eps_target=e, seed=0, component=source[0], metric=source[1], value=value)
+
+    rows = []
+    for d in ("dpsgd", "gani"):
+        for e in (1.0, 2.0, 4.0):
+            if (d, e) == diverged:
+                rows.append(row(d, e, schema.DIVERGED, "shadow 4 at epoch 5, step 115 (loss nan)"))
+                continue
+            rows += [row(d, e, schema.ATE, 10.0 / e), row(d, e, schema.ATE_SD, 0.5), row(d, e, schema.MIA_AUC, 0.55),
+                     row(d, e, schema.MIA_AUC_LO, 0.5), row(d, e, schema.MIA_AUC_HI, 0.6),
+                     row(d, e, schema.PRIVACY_UNIT, "window")]
+    return rows
+
+
+def test_plots_and_tables_mark_the_diverged_point(tmp_path: Path) -> None:
+    rows = grid_rows(("gani", 1.0))
+    for source in (schema.ATE, schema.MIA_AUC):
+        fig, ax = plt.subplots()
+        assert _mark_diverged(ax, rows, source) == [1.0]
+        (line,) = ax.lines
+        assert line.get_marker() == "x" and list(line.get_xdata()) == [1.0]
+        plt.close(fig)
+        fig, ax = plt.subplots()
+        assert _mark_diverged(ax, grid_rows(("none", 0.0)), source) == [] and not ax.lines  # nothing lost
+        plt.close(fig)
+    ate_eps_plot(rows, tmp_path / "ate.png")
+    mia_eps_plot(rows, tmp_path / "mia.png")
+    assert (tmp_path / "ate.png").stat().st_size > 0 and (tmp_path / "mia.png").stat().st_size > 0
+    table = build_table(rows)
+    (gani1,) = [r for r in table if r["defense"] == "gani" and r["eps_target"] == 1.0]
+    assert gani1["ate"] is None and gani1["diverged"].startswith("shadow 4")
+    assert "shadow 4 at epoch 5, step 115 (loss nan)" in to_markdown(table)
+    assert diverged_notes(rows) == ["gani eps=1 (seed 0): training diverged: shadow 4 at epoch 5, step 115 (loss nan)"]
