@@ -43,7 +43,8 @@ from targets.data.splits import Splits
 from targets.data.windows import WindowSet
 from targets.grads import per_example_loss
 from targets.model import ModelConfig
-from targets.train import TrainConfig, TrainedModel, initial_model, rotated_predict, train_model
+from targets.predict import rotated_predict
+from targets.train import TrainConfig, TrainedModel, initial_model, train_model
 
 log = logging.getLogger(__name__)
 

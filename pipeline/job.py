@@ -30,7 +30,8 @@ from targets.data.splits import Splits, make_splits
 from targets.data.windows import WindowSet
 from targets.evaluate import METRICS, evaluate_utility, mean_metrics, per_recording
 from targets.model import count_parameters
-from targets.train import TrainedModel, predict
+from targets.predict import predict
+from targets.train import TrainedModel
 
 status = logging.getLogger(STATUS_LOGGER)  # one line per phase (the CLI shows it)
 GUARANTEE_FIELDS = ("kind", "epsilon", "delta", "privacy_unit", "accountant", "sampler")

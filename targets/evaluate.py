@@ -12,7 +12,7 @@ import numpy as np
 from targets import metrics
 from targets.data.windows import WindowSet
 from targets.model import ConvXformer
-from targets.train import predict
+from targets.predict import predict
 
 METRICS = ("ate", "ate_euclidean", "rte", "vel_rmse", "scale_consistency")
 EXAMPLE_EVERY = 20  # frames between plotted points of the sample trajectory (0.1 s at 200 Hz)

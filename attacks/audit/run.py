@@ -35,7 +35,8 @@ from core.results import Measure
 from core.seeds import derive, np_rng, torch_gen
 from targets.data.windows import WindowSet
 from targets.grads import group_means, per_example_loss, per_sample_gradients
-from targets.train import TrainedModel, predict, train_model
+from targets.predict import predict
+from targets.train import TrainedModel, train_model
 from targets.units import draw_unit_windows, unit_ids, unit_members
 
 ONE_RUN_KINDS = ("whitebox", "blackbox")

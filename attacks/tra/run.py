@@ -17,7 +17,7 @@ from core import schema
 from core.results import Measure
 from core.seeds import np_rng
 from targets.data.windows import WindowSet
-from targets.train import predictor
+from targets.predict import predictor
 
 HEADLINE = ("success", "success_lo", "success_hi", "advantage", "advantage_lo", "advantage_hi", "p", "auc",
             "auc_lo", "auc_hi", "success_nonmember", "n_pairs")
