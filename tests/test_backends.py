@@ -29,6 +29,18 @@ def _task(context: int, item: int) -> tuple[int, int]:
     return context * item, os.getpid()
 
 
+def _diverged(context: None, item: int) -> TrainingDiverged:
+    """What a bank task returns for a diverged model (attacks/bank.py::_train_task)."""
+    return TrainingDiverged(f"model {item}", f"shadow {item}", 5, 115 + item, float("inf"))
+
+
+def _fields(errors: list[TrainingDiverged]) -> list[tuple]:
+    return [(type(e), str(e), e.model, e.epoch, e.step, e.loss) for e in errors]
+
+
+EXPECTED_DIVERGED = [(TrainingDiverged, f"model {i}", f"shadow {i}", 5, 115 + i, float("inf")) for i in (3, 4)]
+
+
 def _sleep_then_touch(context: str, seconds: float) -> float:
     time.sleep(seconds)
     Path(context, f"{seconds}").touch()
@@ -59,6 +71,8 @@ def test_local_map_keeps_item_order(workers: int) -> None:
     assert (pids == {os.getpid()}) == (workers == 1)  # inline with one worker, spawned processes otherwise
     with pytest.raises(TrainingDiverged, match="item -1"):
         backend.map(_task, 3, [1, -1], workers=workers, threads=here)
+    # a returned divergence keeps where it happened across processes (the bank reports it)
+    assert _fields(backend.map(_diverged, None, [3, 4], workers=workers, threads=here)) == EXPECTED_DIVERGED
 
 
 def test_a_task_runs_inline_only_on_the_threads_it_asks_for() -> None:
@@ -145,6 +159,7 @@ def test_ray_map_keeps_item_order_and_the_error_type(local_ray) -> None:
     assert os.getpid() not in {p for _, p in out}  # Ray workers, not this process
     with pytest.raises(TrainingDiverged, match="item -1"):  # a task's error keeps its type through Ray
         backend.map(_task, 3, [1, -1], workers=1)
+    assert _fields(backend.map(_diverged, None, [3, 4], workers=1)) == EXPECTED_DIVERGED
     backend.close()  # joined, not started: the fixture's Ray keeps running
     assert ray.is_initialized()
 
