@@ -31,7 +31,7 @@ from pipeline.run import (
     default_run_dir,
     finish,
     load_baseline,
-    read_run,
+    merge_runs,
     run_all,
     start_run_dir,
     write_results,
@@ -65,8 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="content-addressed cache of trained models (default runs/cache)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override any config value, e.g. --set train.epochs=3 (repeatable)")
-    p.add_argument("--report-only", type=Path, metavar="DIR",
-                   help="rebuild the tables and plots of the finished run in DIR without training")
+    p.add_argument("--report-only", type=Path, action="append", metavar="DIR",
+                   help="rebuild the tables and plots of the finished run in DIR without training; repeat it "
+                        "with --out OUT to merge runs of the same settings (other defenses or eps) into OUT")
     p.add_argument("--check", type=Path, metavar="BASELINE.json",
                    help="exit 1 when an attack is stronger than the baseline allows or a proven guarantee "
                         "is violated (the CI gate)")
@@ -171,11 +172,16 @@ def main(argv: list[str] | None = None) -> int:
     progress = not args.quiet and sys.stderr.isatty()
     try:
         if args.report_only is not None:
-            cfg, rows, arrays = read_run(args.report_only)
+            if len(args.report_only) > 1 and args.out is None:
+                raise InputError("--report-only given several folders: name the merged run's folder with --out")
+            cfg, rows, arrays = merge_runs(args.report_only)
             baseline = load_baseline(args.check, cfg)
-            md, result = finish(rows, arrays, args.report_only, cfg, write_baseline_to=args.write_baseline,
-                                baseline=baseline)
-            return report(md, args.report_only, result, args)
+            out = args.out or args.report_only[0]
+            if args.out is not None:  # a new run folder, complete: config, rows, arrays, then tables and plots
+                start_run_dir(cfg, out)
+                write_results(out, rows, arrays)
+            md, result = finish(rows, arrays, out, cfg, write_baseline_to=args.write_baseline, baseline=baseline)
+            return report(md, out, result, args)
         cfg = load_config(args)
         baseline = load_baseline(args.check, cfg)
         check_source(cfg.data)

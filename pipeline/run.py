@@ -2,9 +2,10 @@
 
 `build_config` merges a profile (configs/) with the CLI's choices and `--set` overrides; `run_all`
 runs every (defense, eps) job for every seed; `start_run_dir` writes config.json before any work,
-`write_results` the rows and plot arrays after it, `read_run` reads a finished folder back, and
-`finish` writes the tables, plots and baseline and applies the gate (docs/architecture.md section 3).
-Nothing here prints: the CLI (run_audit.py) does.
+`write_results` the rows and plot arrays after it, `read_run` reads a finished folder back,
+`merge_runs` several of the same settings as one, and `finish` writes the tables, plots and baseline
+and applies the gate (docs/architecture.md section 3). Nothing here prints: the CLI (run_audit.py)
+does.
 """
 from __future__ import annotations
 
@@ -114,6 +115,42 @@ def read_run(run_dir: Path) -> tuple[AuditConfig, list[Row], Arrays]:
     except (json.JSONDecodeError, TypeError) as exc:
         raise InputError(f"--report-only {run_dir}: malformed config.json or results.jsonl ({exc})") from exc
     arrays = load_arrays(run_dir / "arrays.pt") if (run_dir / "arrays.pt").exists() else {}
+    return cfg, rows, arrays
+
+
+def _settings(cfg: AuditConfig) -> dict[str, Any]:
+    """What must agree for runs to share one table: everything but the profile's name, where the
+    jobs ran, and which defenses and eps they covered."""
+    d = cfg.to_dict()
+    d.pop("profile")
+    d.pop("compute")
+    d["run"] = {k: v for k, v in d["run"].items() if k not in ("defenses", "eps")}
+    return d
+
+
+def merge_runs(run_dirs: list[Path]) -> tuple[AuditConfig, list[Row], Arrays]:
+    """Finished run folders of the same settings as one run: the config covers every defense and eps
+    of them (defenses in first-seen order, eps sorted), rows and arrays are theirs. A grid run in
+    parts (one eps, one job, one machine at a time) is reported as one table this way."""
+    runs = [(d, *read_run(d)) for d in run_dirs]
+    first = runs[0]
+    owner: dict[tuple, Path] = {}
+    rows: list[Row] = []
+    arrays: Arrays = {}
+    for d, cfg, run_rows, run_arrays in runs:
+        if _settings(cfg) != _settings(first[1]):
+            raise InputError(f"--report-only {d}: its settings differ from {first[0]}'s; only runs of the same "
+                             "settings (other defenses or eps) make one table")
+        for job in sorted({(r.defense, r.eps_target, r.seed) for r in run_rows}, key=str):
+            if job in owner:
+                raise InputError(f"--report-only: job {job} is in both {owner[job]} and {d}; give folders that "
+                                 "hold different jobs")
+            owner[job] = d
+        rows += run_rows
+        arrays.update(run_arrays)
+    names = list(dict.fromkeys(n for _, cfg, _, _ in runs for n in cfg.run.defenses))
+    eps = sorted({e for _, cfg, _, _ in runs for e in cfg.run.eps})
+    cfg = dataclasses.replace(first[1], run=dataclasses.replace(first[1].run, defenses=tuple(names), eps=tuple(eps)))
     return cfg, rows, arrays
 
 
