@@ -12,13 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import defenses
 import run_audit
 from attacks.bank import bank_diverged
 from core import schema
 from core.errors import TrainingDiverged
 from core.results import Row
-from defenses import DEFENSES
 from pipeline.families import FAMILIES, Family
 from reports.plots import _mark_diverged, ate_eps_plot, mia_eps_plot, plt
 from reports.table import build_table, diverged_notes, to_markdown
@@ -27,15 +25,7 @@ PLUGIN = Path(__file__).parent / "plugins" / "diverging.py"
 LIGHT = ("--shadows", "2", "--set", "audit.onerun_canaries=0", "--set", "audit.step.slow_trials=300")
 
 
-@pytest.fixture(autouse=True)
-def registry():
-    """Each test starts from the built-in registry and leaves it so."""
-    saved, files = dict(DEFENSES), dict(defenses._PLUGIN_FILES)
-    yield
-    DEFENSES.clear()
-    DEFENSES.update(saved)
-    defenses._PLUGIN_FILES.clear()
-    defenses._PLUGIN_FILES.update(files)
+pytestmark = pytest.mark.usefixtures("builtin_registry")  # tests/conftest.py
 
 
 def smoke(tmp_path: Path, *args: str) -> tuple[int, Path]:

@@ -9,7 +9,6 @@ from pathlib import Path
 import pytest
 import torch
 
-import defenses
 import run_audit
 from attacks.audit.step import StepAuditConfig, audit_step
 from defenses import BUILTIN, DEFENSES, TrainingPlan, build_defense, load_plugins
@@ -19,15 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PLUGINS = Path(__file__).parent / "plugins"
 
 
-@pytest.fixture(autouse=True)
-def registry():
-    """Each test starts from the built-in registry and leaves it so."""
-    saved, files = dict(DEFENSES), dict(defenses._PLUGIN_FILES)
-    yield
-    DEFENSES.clear()
-    DEFENSES.update(saved)
-    defenses._PLUGIN_FILES.clear()
-    defenses._PLUGIN_FILES.update(files)
+pytestmark = pytest.mark.usefixtures("builtin_registry")  # tests/conftest.py
 
 
 def example_file(tmp_path: Path) -> Path:
