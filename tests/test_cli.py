@@ -3,11 +3,13 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 from formats import walking_motion, write_ronin_dataset, write_ronin_motion
+from light import LIGHT_GIA
 
 import run_audit
 from attacks.audit.bounds import VERDICTS
@@ -17,17 +19,25 @@ from defenses import DEFENSES, TrainingPlan
 PLAN = TrainingPlan(dataset_size=100, batch_size=10, steps=10, eps=1.0, delta=1e-5)
 
 
-# GIA at a tenth of smoke's optimisation budget: these tests check files, columns and the cache, not
-# attack strength (the smoke gate of .ci/run runs the profile as it is)
-LIGHT_GIA = ("--set", "gia.attack_settings.invertgrad.steps=10", "--set", "gia.n_windows=2",
-             "--set", "gia.n_detail=2", "--set", "gia.n_multi_windows=4")
-
-
 def run(tmp_path: Path, *args: str) -> tuple[int, Path]:
     out = tmp_path / "run"
     code = run_audit.main(["--profile", "smoke", "--quiet", "--out", str(out),
                            "--cache", str(tmp_path / "cache"), *args])
     return code, out
+
+
+@pytest.fixture(scope="module")
+def none_run(tmp_path_factory) -> Path:
+    """One cold smoke run of `none` (the run folder and its cache), trained once for the tests that
+    start from it; each test works on its own copy."""
+    base = tmp_path_factory.mktemp("none-run")
+    assert run(base, "--defense", "none", *LIGHT_GIA)[0] == 0
+    return base
+
+
+def copy_of(src: Path, tmp_path: Path) -> Path:
+    shutil.copytree(src, tmp_path, dirs_exist_ok=True)
+    return tmp_path / "run"
 
 
 @pytest.mark.parametrize("args, message", [
@@ -60,9 +70,8 @@ def test_malformed_ronin_file_exits_2(tmp_path: Path, capsys) -> None:
     assert not out.exists()
 
 
-def test_smoke_run_writes_config_first_and_every_table(tmp_path: Path, capsys) -> None:
-    code, out = run(tmp_path, "--defense", "none", *LIGHT_GIA)
-    assert code == 0
+def test_smoke_run_writes_config_first_and_every_table(tmp_path: Path, capsys, none_run: Path) -> None:
+    out = copy_of(none_run, tmp_path)
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["profile"] == "smoke" and cfg["run"]["defenses"] == ["none"]
     with open(out / "table.csv") as fh:
@@ -121,8 +130,9 @@ def test_smoke_run_writes_config_first_and_every_table(tmp_path: Path, capsys) -
     assert _without_wall((out / "table.csv").read_text()) == _without_wall(first)
 
 
-def test_report_only_and_the_ci_gate(tmp_path: Path, capsys) -> None:
+def test_report_only_and_the_ci_gate(tmp_path: Path, capsys, none_run: Path) -> None:
     baseline = tmp_path / "baseline.json"
+    copy_of(none_run, tmp_path)  # the job comes from the copied cache
     code, out = run(tmp_path, "--defense", "none", *LIGHT_GIA, "--write-baseline", str(baseline))
     assert code == 0 and json.loads(baseline.read_text())["profile"] == "smoke"
     tables = {name: (out / name).read_bytes() for name in ("table.csv", "table.tex", "table.md")}
@@ -166,8 +176,9 @@ def _without_wall(text: str) -> list[dict]:
 
 @pytest.mark.parametrize("defense", sorted(set(DEFENSES) - {"none"}))
 def test_every_defense_runs_on_smoke(tmp_path: Path, defense: str) -> None:
-    # MIA and both audits; GIA and TRA run for every defense in the smoke gate of .ci/run
-    code, out = run(tmp_path, "--defense", defense, "--eps", "1.0", "--attacks", "mia,audit")
+    # MIA and both audits, one epoch; GIA and TRA run for every defense in the smoke gate of .ci/run
+    code, out = run(tmp_path, "--defense", defense, "--eps", "1.0", "--attacks", "mia,audit",
+                    "--set", "train.epochs=1")
     assert code == 0
     with open(out / "table.csv") as fh:
         (row,) = list(csv.DictReader(fh))

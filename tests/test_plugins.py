@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from light import LIGHT_GIA
 
 import run_audit
 from attacks.audit.step import StepAuditConfig, audit_step
@@ -43,7 +44,8 @@ def table(out: Path) -> list[dict[str, str]]:
 
 
 def test_the_documented_example_runs_as_written_with_every_column(tmp_path: Path) -> None:
-    code, out = smoke(tmp_path, "--plugin", str(example_file(tmp_path)), "--defense", "layerclip", "--eps", "1")
+    code, out = smoke(tmp_path, "--plugin", str(example_file(tmp_path)), "--defense", "layerclip", "--eps", "1",
+                      *LIGHT_GIA)
     assert code == 0
     (row,) = table(out)
     assert row["defense"] == "layerclip" and row["guarantee"] == "(eps,delta)-DP"
