@@ -24,7 +24,7 @@ from core.device import resolve_device
 from core.errors import InputError
 from core.io import atomic_write_text
 from core.results import Row, read_rows, write_rows
-from defenses import load_plugins
+from defenses import BUILTIN, load_plugins
 from pipeline.config import AuditConfig, from_dict, gate_digest, jobs, load_profile, run_digest
 from pipeline.job import run_job
 from reports.check import CheckResult, check, make_baseline, read_baseline, write_baseline
@@ -130,7 +130,7 @@ def _settings(cfg: AuditConfig) -> dict[str, Any]:
 
 def merge_runs(run_dirs: list[Path]) -> tuple[AuditConfig, list[Row], Arrays]:
     """Finished run folders of the same settings as one run: the config covers every defense and eps
-    of them (defenses in first-seen order, eps sorted), rows and arrays are theirs. A grid run in
+    of them, rows and arrays are theirs, both in the order one run of all their jobs would have. A grid run in
     parts (one eps, one job, one machine at a time) is reported as one table this way."""
     runs = [(d, *read_run(d)) for d in run_dirs]
     first = runs[0]
@@ -148,8 +148,13 @@ def merge_runs(run_dirs: list[Path]) -> tuple[AuditConfig, list[Row], Arrays]:
             owner[job] = d
         rows += run_rows
         arrays.update(run_arrays)
-    names = list(dict.fromkeys(n for _, cfg, _, _ in runs for n in cfg.run.defenses))
+    # the order of one run of them all: built-in defenses in registry order (that of `--defense all`),
+    # then plug-ins as first seen; in each defense, eps ascending, then seeds
+    seen = list(dict.fromkeys(n for _, cfg, _, _ in runs for n in cfg.run.defenses))
+    names = sorted(seen, key=lambda n: BUILTIN.index(n) if n in BUILTIN else len(BUILTIN))
     eps = sorted({e for _, cfg, _, _ in runs for e in cfg.run.eps})
+    rank = {n: i for i, n in enumerate(names)}
+    rows.sort(key=lambda r: (rank.get(r.defense, len(rank)), -1.0 if r.eps_target is None else r.eps_target, r.seed))
     cfg = dataclasses.replace(first[1], run=dataclasses.replace(first[1].run, defenses=tuple(names), eps=tuple(eps)))
     return cfg, rows, arrays
 

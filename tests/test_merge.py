@@ -38,14 +38,15 @@ def table(out: Path) -> list[dict[str, str]]:
 
 
 def test_parts_of_a_grid_merge_into_one_run(tmp_path: Path) -> None:
-    a = finished_run(tmp_path / "eps1", "dpsgd,gani", "1")
-    b = finished_run(tmp_path / "eps2-4", "gani,dpsgd", "4,2")
+    a = finished_run(tmp_path / "eps1", "gani,dpsgd", "1")
+    b = finished_run(tmp_path / "eps2-4", "dpsgd,gani", "4,2")
     out = tmp_path / "all"
     assert run_audit.main(["--report-only", str(a), "--report-only", str(b), "--out", str(out), "--quiet"]) == 0
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["run"]["defenses"] == ["dpsgd", "gani"] and cfg["run"]["eps"] == [1.0, 2.0, 4.0]
-    got = {(r["defense"], float(r["eps_target"])): float(r["ate"]) for r in table(out)}
-    assert got == {(d, e): 10.0 / e for d in ("dpsgd", "gani") for e in (1.0, 2.0, 4.0)}
+    rows = table(out)  # in the order of one run of them all: defenses as the registry has them, eps ascending
+    got = [(r["defense"], float(r["eps_target"]), float(r["ate"])) for r in rows]
+    assert got == [(d, e, 10.0 / e) for d in ("dpsgd", "gani") for e in (1.0, 2.0, 4.0)]
     assert (out / "ate_vs_eps.png").exists() and (out / "mia_auc_vs_eps.png").exists()
     # the merged folder is a finished run of its own: it re-reports alone, to the same table
     first = (out / "table.csv").read_text()
