@@ -188,7 +188,7 @@ def test_smoke_table_is_the_same_under_ray_and_local(tmp_path: Path, local_ray) 
     args = ["--profile", "smoke", "--quiet", "--defense", "none,dpsgd", "--eps", "1", "--shadows", "3",
             "--attacks", "gia,audit", "--set", "audit.onerun_canaries=0", "--set", "gia.n_windows=2",
             "--set", "gia.multi_batch_size=0", "--set", "gia.n_detail=2", "--set", "audit.step.n_trials=20000",
-            "--set", "audit.step.pilot_trials=4000"]
+            "--set", "audit.step.pilot_trials=4000", "--set", "train.epochs=1"]
     assert run_audit.main([*args, "--out", str(tmp_path / "local"), "--cache", str(tmp_path / "c1")]) == 0
     # a Ray job's own phases get the local run's thread count, so float reductions run in the same order
     assert run_audit.main([*args, "--backend", "ray", "--set", f"compute.job_cpus={torch.get_num_threads()}",

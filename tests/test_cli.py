@@ -176,9 +176,10 @@ def _without_wall(text: str) -> list[dict]:
 
 @pytest.mark.parametrize("defense", sorted(set(DEFENSES) - {"none"}))
 def test_every_defense_runs_on_smoke(tmp_path: Path, defense: str) -> None:
-    # MIA and both audits, one epoch; GIA and TRA run for every defense in the smoke gate of .ci/run
+    # MIA (200 bootstrap resamples) and both audits, one epoch; GIA and TRA run for every defense in
+    # the smoke gate of .ci/run
     code, out = run(tmp_path, "--defense", defense, "--eps", "1.0", "--attacks", "mia,audit",
-                    "--set", "train.epochs=1")
+                    "--set", "train.epochs=1", "--set", "mia.n_boot=200")
     assert code == 0
     with open(out / "table.csv") as fh:
         (row,) = list(csv.DictReader(fh))
