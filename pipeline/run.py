@@ -148,14 +148,13 @@ def merge_runs(run_dirs: list[Path]) -> tuple[AuditConfig, list[Row], Arrays]:
             owner[job] = d
         rows += run_rows
         arrays.update(run_arrays)
-    # the order of one run of them all: built-in defenses in registry order (that of `--defense all`),
-    # then plug-ins as first seen; in each defense, eps ascending, then seeds
+    # built-in defenses in registry order (that of `--defense all`), then plug-ins as first seen
     seen = list(dict.fromkeys(n for _, cfg, _, _ in runs for n in cfg.run.defenses))
     names = sorted(seen, key=lambda n: BUILTIN.index(n) if n in BUILTIN else len(BUILTIN))
     eps = sorted({e for _, cfg, _, _ in runs for e in cfg.run.eps})
-    rank = {n: i for i, n in enumerate(names)}
-    rows.sort(key=lambda r: (rank.get(r.defense, len(rank)), -1.0 if r.eps_target is None else r.eps_target, r.seed))
     cfg = dataclasses.replace(first[1], run=dataclasses.replace(first[1].run, defenses=tuple(names), eps=tuple(eps)))
+    order = {job: i for i, job in enumerate(jobs(cfg))}  # the job order one run of the merged config has
+    rows.sort(key=lambda r: (order[(r.defense, r.eps_target)], r.seed))
     return cfg, rows, arrays
 
 
