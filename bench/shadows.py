@@ -13,6 +13,10 @@ Caching is off for both, so nothing is loaded instead of trained.
 (workers x baseline) is the ratio a pool of `--workers` processes would reach if they shared the
 machine perfectly (no start-up, no memory contention), the floor of this design. It is timed
 last, after the process has warmed up, so on tiny profiles (smoke) it reads too low; use default.
+
+`--warm` trains the bank a second time on the same backend, whose pool is then already running:
+a run's first bank pays the workers' start-up, and every later bank of the run (the next job's)
+gets the warm pool (core/backends/local.py). Both ratios are printed.
 """
 from __future__ import annotations
 
@@ -27,6 +31,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from attacks.bank import BankConfig, Recipe, model_seed, train_bank  # noqa: E402
+from core.backends import BackendConfig, build_backend  # noqa: E402
 from core.cache import Cache  # noqa: E402
 from core.seeds import np_rng  # noqa: E402
 from core.tuning import tune_process  # noqa: E402
@@ -46,6 +51,7 @@ def main() -> int:
     p.add_argument("--defense", default="none")
     p.add_argument("--epochs", type=int, default=None, help="override train.epochs")
     p.add_argument("--floor", action="store_true", help="also time one model on one thread (the pool's floor)")
+    p.add_argument("--warm", action="store_true", help="train the bank again on the pool the first bank started")
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     cfg = AuditConfig.from_dict(load_profile(args.profile))
@@ -68,13 +74,21 @@ def main() -> int:
                         seed=model_seed(recipe.seed, i), cache=Cache(None))
         return (time.perf_counter() - start) / 2
 
+    def bank_s() -> float:
+        start = time.perf_counter()
+        train_bank(recipe, windows, splits, val_idx, cfg=BankConfig(n_models=args.k, workers=args.workers),
+                   cache=Cache(None), backend=backend)
+        return time.perf_counter() - start
+
     t_one = one_model_s()
-    start = time.perf_counter()
-    train_bank(recipe, windows, splits, val_idx, cfg=BankConfig(n_models=args.k, workers=args.workers),
-               cache=Cache(None))
-    t_bank = time.perf_counter() - start
+    backend = build_backend(BackendConfig())  # the run's backend: its pool outlives one bank
+    t_bank = bank_s()
     ratio = t_bank / (args.k * t_one)
     out = {"ratio": ratio, "t_one_s": t_one, "t_bank_s": t_bank, "k": args.k}
+    if args.warm:
+        out["t_bank_warm_s"] = bank_s()
+        out["ratio_warm"] = out["t_bank_warm_s"] / (args.k * t_one)
+    backend.close()
     if args.floor:
         torch.set_num_threads(1)  # last: it also leaves MKL's dynamic threading off (core/backends/base.py)
         out["t_one_1thread_s"] = one_model_s()
@@ -84,8 +98,10 @@ def main() -> int:
     else:
         floor = (f"; one thread {out['t_one_1thread_s']:.1f} s per model, floor {out['floor']:.2f}"
                  if args.floor else "")
+        warm = (f"; again on the warm pool {out['t_bank_warm_s']:.1f} s, ratio {out['ratio_warm']:.2f}"
+                if args.warm else "")
         print(f"one model {t_one:.1f} s; {args.k} models with {args.workers} workers {t_bank:.1f} s; "
-              f"ratio {ratio:.2f} (target < 1.0){floor}")
+              f"ratio {ratio:.2f} (target < 1.0){warm}{floor}")
     return 0
 
 

@@ -73,6 +73,47 @@ def test_local_map_keeps_item_order(workers: int) -> None:
         backend.map(_task, 3, [1, -1], workers=workers, threads=here)
     # a returned divergence keeps where it happened across processes (the bank reports it)
     assert _fields(backend.map(_diverged, None, [3, 4], workers=workers, threads=here)) == EXPECTED_DIVERGED
+    backend.close()
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def test_local_pool_serves_later_maps_with_their_own_context() -> None:
+    """One pool per (workers, threads) until close: the second map's tasks see the second context,
+    in the same worker processes; close shuts them down."""
+    backend = build_backend(BackendConfig())
+    first = backend.map(_task, 3, [1, 2, 3, 4], workers=2)
+    second = backend.map(_task, 10, [1, 2, 3, 4], workers=2)
+    assert [v for v, _ in first] == [3, 6, 9, 12] and [v for v, _ in second] == [10, 20, 30, 40]
+    pids = {p for _, p in first + second}
+    assert os.getpid() not in pids and 1 <= len(pids) <= 2  # the same two workers, not four
+    assert backend.pools() == [(2, 1)]
+    backend.close()
+    assert backend.pools() == []
+    deadline = time.monotonic() + 10.0
+    while any(_pid_alive(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(_pid_alive(p) for p in pids)
+
+
+def test_local_pool_is_terminated_when_the_caller_stops(tmp_path: Path) -> None:
+    """What Ctrl-C does locally: leaving the iteration terminates the pool, so the task still running
+    never finishes, and the next map gets a fresh pool."""
+    backend = build_backend(BackendConfig())
+    done = backend.imap_unordered(_sleep_then_touch, str(tmp_path), [0.0, 4.0], workers=2)
+    assert next(done) == (0, 0.0)
+    done.close()  # as KeyboardInterrupt inside the loop would
+    assert backend.pools() == []
+    time.sleep(5.0)
+    assert (tmp_path / "0.0").exists() and not (tmp_path / "4.0").exists()
+    assert [v for v, _ in backend.map(_task, 2, [1, 2], workers=2)] == [2, 4]
+    backend.close()
 
 
 def test_a_task_runs_inline_only_on_the_threads_it_asks_for() -> None:
@@ -85,6 +126,7 @@ def test_a_task_runs_inline_only_on_the_threads_it_asks_for() -> None:
     assert other[0] == here + 1 and other[1] != os.getpid()  # one spawned process
     assert [t for t, _ in backend.map(_threads, None, [0, 1, 2], workers=2)] == [1, 1, 1]
     assert torch.get_num_threads() == here
+    backend.close()
 
 
 def test_ray_backend_without_ray_exits_2_writing_nothing(tmp_path: Path, capsys, monkeypatch) -> None:

@@ -57,6 +57,12 @@ def worker_setup(threads: int, levels: dict[str, int]) -> None:
     tune_process()
     if not logging.getLogger().handlers:
         logging.basicConfig(level=levels.get("", logging.WARNING), format="%(levelname)s %(name)s: %(message)s")
+    apply_levels(levels)
+
+
+def apply_levels(levels: dict[str, int]) -> None:
+    """The driver's log levels (`log_levels`) in this process: at a worker's start, and again for each
+    map a long-lived worker serves (the driver's levels may have changed since)."""
     for name, level in levels.items():
         logging.getLogger(name or None).setLevel(level)
 
