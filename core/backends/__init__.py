@@ -18,4 +18,6 @@ def build_backend(cfg: BackendConfig) -> Backend:
     return BACKENDS[cfg.backend](cfg)
 
 
-LOCAL = build_backend(BackendConfig())  # the default everywhere: this machine's processes
+# The default of every caller that passes no backend. Nothing closes it: its pools live until the process exits,
+# when multiprocessing's exit handler terminates their workers.
+LOCAL = build_backend(BackendConfig())
