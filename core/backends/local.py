@@ -32,10 +32,6 @@ from core.backends.base import Backend, Task, apply_levels, log_levels, runs_inl
 _WORKER: dict[str, Any] = {}  # in a worker: the map whose context it holds, and that context
 
 
-def _init(threads: int, levels: dict[str, int]) -> None:
-    worker_setup(threads, levels)
-
-
 def _call(message: tuple[str, Task, dict[str, int], int, Any]) -> tuple[int, Any]:
     """One task in a worker; the map's context is read from its file on the worker's first task of that map."""
     path, task, levels, i, item = message
@@ -69,7 +65,7 @@ class LocalBackend(Backend):
     def _pool(self, workers: int, threads: int) -> Pool:
         key = (workers, threads)
         if key not in self._pools:
-            self._pools[key] = mp.get_context("spawn").Pool(workers, initializer=_init,
+            self._pools[key] = mp.get_context("spawn").Pool(workers, initializer=worker_setup,
                                                             initargs=(threads, log_levels()))
         return self._pools[key]
 
