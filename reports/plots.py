@@ -140,6 +140,23 @@ def _units(rows: list[Row]) -> dict[str, str]:
     return {r.defense: str(r.value) for r in rows if r.component == component and r.metric == metric}
 
 
+def _colours(rows: list[Row]) -> dict[str, str]:
+    """defense -> its colour, the same in every eps plot (sorted names over the rows with an eps)."""
+    names = sorted({r.defense for r in rows if r.eps_target is not None})
+    return {d: f"C{i}" for i, d in enumerate(names)}
+
+
+def _dodge(i: int, n: int, *, width: float = 0.035) -> float:
+    """The x factor of series i of n at one eps: side by side on the log axis, centred on the eps,
+    so that the error bars of defenses at the same eps do not hide each other."""
+    return float(np.exp(width * (i - (n - 1) / 2)))
+
+
+def _legend(ax: plt.Axes) -> None:
+    """The legend right of the axes: inside, it covered the points and bars (savefig's tight box keeps it)."""
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+
+
 def _style(unit: str) -> dict[str, Any]:
     """Window-level defenses solid with circles; unit-level ones dashed with squares."""
     return {"ls": "-", "marker": "o"} if unit in ("window", "none") else {"ls": "--", "marker": "s"}
@@ -169,9 +186,12 @@ def ate_series(rows: list[Row]) -> tuple[dict[str, dict[str, Any]], str]:
 
 def ate_eps_plot(rows: list[Row], path: Path) -> None:
     series, bars_are = ate_series(rows)
+    colours = _colours(rows)
     fig, ax = plt.subplots(figsize=(6.5, 4))
-    for d, c in series.items():
-        ax.errorbar(c["eps"], c["mean"], yerr=c["bar"], capsize=3, label=f"{d} ({c['unit']})", **_style(c["unit"]))
+    for i, (d, c) in enumerate(series.items()):
+        xs = [e * _dodge(i, len(series)) for e in c["eps"]]
+        ax.errorbar(xs, c["mean"], yerr=c["bar"], capsize=3, label=f"{d} ({c['unit']})", color=colours[d],
+                    **_style(c["unit"]))
     for (d, e), v in _per_seed(rows, ATE).items():
         if e is None:
             ax.axhline(float(np.mean(v)), color="k", ls=":", label=f"{d} (no privacy)")
@@ -184,7 +204,7 @@ def ate_eps_plot(rows: list[Row], path: Path) -> None:
     _eps_ticks(ax, series_eps=[e for c in series.values() for e in c["eps"]] + lost)
     for set_formatter in (ax.yaxis.set_major_formatter, ax.yaxis.set_minor_formatter):
         set_formatter(LogFormatter())  # metres as plain numbers (14, 20), not 1.4 x 10^1
-    ax.legend(fontsize=7)
+    _legend(ax)
     _save(fig, path)
 
 
@@ -213,13 +233,13 @@ def mia_eps_plot(rows: list[Row], path: Path) -> None:
     """The headline MIA AUC per (defense, eps) with its 95% interval, one point per seed (seeds side
     by side); 0.5 is chance."""
     auc, lo, hi = _per_seed(rows, MIA_AUC), _per_seed(rows, MIA_AUC_LO), _per_seed(rows, MIA_AUC_HI)
-    units = _units(rows)
+    units, colours, curves = _units(rows), _colours(rows), sorted(_curves(auc).items())
     fig, ax = plt.subplots(figsize=(6.5, 4))
-    for colour, (d, pts) in enumerate(sorted(_curves(auc).items())):
+    for i, (d, pts) in enumerate(curves):
         unit = units.get(d, "window")
         n = max(len(v) for _, v in pts)
-        for s in range(n):
-            shift = 1.0 + 0.03 * (s - (n - 1) / 2)  # seeds side by side on the log axis
+        for s in range(n):  # defenses side by side, and each defense's seeds side by side within its slot
+            shift = _dodge(i, len(curves)) * _dodge(s, n, width=0.01)
             xs, ys, err = [], [], [[], []]
             for e, v in pts:
                 if s < len(v):
@@ -228,7 +248,7 @@ def mia_eps_plot(rows: list[Row], path: Path) -> None:
                     err[0].append(max(v[s] - lo.get((d, e), [np.nan] * n)[s], 0.0))
                     err[1].append(max(hi.get((d, e), [np.nan] * n)[s] - v[s], 0.0))
             ax.errorbar(xs, ys, yerr=err, capsize=3, label=f"{d} ({unit})" if s == 0 else None,
-                        color=f"C{colour}", **_style(unit))
+                        color=colours[d], **_style(unit))
     for (d, e), v in auc.items():
         if e is None:
             ax.axhline(float(np.mean(v)), color="k", ls=":", label=f"{d} (no privacy)")
@@ -236,8 +256,8 @@ def mia_eps_plot(rows: list[Row], path: Path) -> None:
     ax.set(xscale="log", xlabel="target eps", ylabel="headline MIA AUC",
            title="membership inference versus privacy (95% intervals)")
     lost = _mark_diverged(ax, rows, MIA_AUC)
-    _eps_ticks(ax, series_eps=[e for pts in _curves(auc).values() for e, _ in pts] + lost)
-    ax.legend(fontsize=7)
+    _eps_ticks(ax, series_eps=[e for _, pts in curves for e, _ in pts] + lost)
+    _legend(ax)
     _save(fig, path)
 
 

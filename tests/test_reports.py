@@ -258,6 +258,32 @@ def test_the_ate_plot_draws_the_constant_speed_baseline_and_plain_eps_ticks(tmp_
     assert labels and all(x.replace(".", "", 1).isdigit() for x in labels), labels  # plain metres
 
 
+def test_the_eps_plots_set_defenses_side_by_side_in_one_colour_each(tmp_path: Path, monkeypatch) -> None:
+    import matplotlib.colors as mcolors
+
+    import reports.plots as plots
+    figures = []
+    monkeypatch.setattr(plots, "_save", lambda fig, path: figures.append(fig))
+    rows = _grid_rows()
+    plots.ate_eps_plot(rows, tmp_path / "a.png")
+    plots.mia_eps_plot(rows, tmp_path / "b.png")
+    colour_of = []
+    for fig in figures:
+        (ax,) = fig.axes
+        handles, labels = ax.get_legend_handles_labels()
+        lines = {lab.split(" ")[0]: h[0] for h, lab in zip(handles, labels, strict=True) if "(" in lab
+                 and hasattr(h, "lines")}  # the errorbar containers: (data line, caps, bars)
+        xs = {d: np.asarray(line.get_xdata(), dtype=float) for d, line in lines.items() if d != "none"}
+        assert set(xs) == {"dpsgd", "dpsgd-user"}
+        for k, eps in enumerate((0.5, 1.0, 4.0)):
+            at = sorted(x[k] for x in xs.values())
+            assert at[0] < eps < at[1]  # apart, one either side of the true eps
+            assert np.sqrt(at[0] * at[1]) == pytest.approx(eps, rel=0.011)  # centred on it on the log axis
+        assert fig.axes[0].get_legend().get_bbox_to_anchor().x0 > ax.bbox.x1 - 1  # the legend is outside
+        colour_of.append({d: mcolors.to_hex(line.get_color()) for d, line in lines.items() if d != "none"})
+    assert colour_of[0] == colour_of[1] and len(set(colour_of[0].values())) == 2
+
+
 def test_the_status_line_gives_each_bound_its_ceiling_and_each_rate_its_n() -> None:
     rows = [r for r in golden_rows() if r.defense == "dpsgd"]
     line = status_line(rows)
