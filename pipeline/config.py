@@ -64,6 +64,10 @@ class RunConfig(Config):
         require(self.seed >= 0, self, "seed", self.seed, "must be >= 0")
         require(self.seeds >= 1, self, "seeds", self.seeds, "must be >= 1")
         require(self.max_val_windows >= 1, self, "max_val_windows", self.max_val_windows, "must be >= 1")
+        for name in ("defenses", "eps", "attacks", "plugins"):  # a repeat would run (or load) one job twice
+            values = getattr(self, name)
+            repeated = sorted({v for v in values if values.count(v) > 1})
+            require(not repeated, self, name, values, f"repeats {', '.join(map(str, repeated))}; give each once")
         require(valid_spec(self.device), self, "device", self.device, "expected auto, cpu, cuda or cuda:N")
 
     @property

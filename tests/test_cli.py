@@ -54,6 +54,8 @@ def copy_of(src: Path, tmp_path: Path) -> Path:
     # data that cannot be split: refused before the run folder exists (pipeline/run.py::check_splits)
     (["--set", "split.heldout_frac=0.01"], "too few to split"),
     (["--seed", "-1"], "RunConfig.seed=-1"),
+    (["--defense", "dpsgd", "--eps", "1,2,1.0"], "repeats 1.0; give each once"),
+    (["--defense", "none,dpsgd,none"], "repeats none; give each once"),
 ])
 def test_bad_input_exits_2_and_writes_nothing(tmp_path: Path, capsys, args: list[str], message: str) -> None:
     code, out = run(tmp_path, *args)
