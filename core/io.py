@@ -6,6 +6,11 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
+# The process's umask, read once (os.umask can only be read by setting it): files end with the
+# permissions a plain open() would give them, not mkstemp's owner-only 0o600.
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
+
 
 def atomic_write(path: str | Path, writer: Callable[[Path], None]) -> None:
     """Call `writer(tmp_path)`, then move tmp_path over `path`; `path` is never half-written."""
@@ -15,6 +20,7 @@ def atomic_write(path: str | Path, writer: Callable[[Path], None]) -> None:
     os.close(fd)
     try:
         writer(Path(tmp))
+        os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
