@@ -1,8 +1,8 @@
 """PNG plots of a run (README, "Every run writes one folder"), drawn from numbers the attacks already computed.
 
 `write_plots(rows, arrays, out_dir)`: ROC curves per defense (log-log), ATE and the headline MIA AUC
-versus eps (window-level defenses solid, recording- or subject-level ones dashed; an x at the top
-where a training diverged), claimed versus
+versus eps (window-level defenses solid, recording- or subject-level ones dashed; the defenses side
+by side at each eps, one colour each in both plots; an x at the top where a training diverged), claimed versus
 audited eps, a sample held-out trajectory (truth versus prediction), a reconstructed window against
 its truth, a recovered trajectory segment with its gaps.
 `arrays[(defense, eps)]` holds the curves and examples of one row; `rows` are the results rows.
