@@ -18,7 +18,7 @@ from core import schema
 from core.errors import TrainingDiverged
 from core.results import Row
 from pipeline.families import FAMILIES, Family
-from reports.plots import _mark_diverged, ate_eps_plot, mia_eps_plot, plt
+from reports.eps_plots import _mark_diverged, ate_eps_plot, mia_eps_plot, plt
 from reports.table import build_table, diverged_notes, to_markdown
 
 PLUGIN = Path(__file__).parent / "plugins" / "diverging.py"

@@ -218,7 +218,7 @@ def _grid_rows() -> list[Row]:
 
 
 def test_ate_series_has_seed_sd_bars_and_marks_the_unit() -> None:
-    from reports.plots import ate_series
+    from reports.eps_plots import ate_series
     series, bars = ate_series(_grid_rows())
     assert bars == "sd over 2 seeds" and set(series) == {"dpsgd", "dpsgd-user"}
     user = series["dpsgd-user"]
@@ -238,9 +238,9 @@ def test_an_eps_grid_writes_both_eps_plots(tmp_path: Path) -> None:
 
 
 def test_the_ate_plot_draws_the_constant_speed_baseline_and_plain_eps_ticks(tmp_path: Path, monkeypatch) -> None:
-    import reports.plots as plots
+    import reports.eps_plots as plots
     figures = []
-    monkeypatch.setattr(plots, "_save", lambda fig, path: figures.append(fig))
+    monkeypatch.setattr(plots, "save", lambda fig, path: figures.append(fig))
     rows = _grid_rows()
     plots.ate_eps_plot(rows, tmp_path / "a.png")
     (ax,) = figures[-1].axes
@@ -261,9 +261,9 @@ def test_the_ate_plot_draws_the_constant_speed_baseline_and_plain_eps_ticks(tmp_
 def test_the_eps_plots_set_defenses_side_by_side_in_one_colour_each(tmp_path: Path, monkeypatch) -> None:
     import matplotlib.colors as mcolors
 
-    import reports.plots as plots
+    import reports.eps_plots as plots
     figures = []
-    monkeypatch.setattr(plots, "_save", lambda fig, path: figures.append(fig))
+    monkeypatch.setattr(plots, "save", lambda fig, path: figures.append(fig))
     rows = _grid_rows()
     plots.ate_eps_plot(rows, tmp_path / "a.png")
     plots.mia_eps_plot(rows, tmp_path / "b.png")
