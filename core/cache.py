@@ -3,12 +3,19 @@
 A cache key is the SHA-256 of a JSON description of everything that determines the object (config
 sections, seeds, data digest), so a changed setting never reuses a stale model, and an interrupted
 run resumes from what was already finished. Checkpoints load with `torch.load(weights_only=True)`.
+
+The code is part of every entry's identity too: the file name is the key together with a digest of
+the source files that compute that kind of entry (`CODE_OF_KIND`), so a harness that was edited or
+upgraded recomputes instead of returning numbers its old code computed. A trained model depends on
+the training code only, so editing an attack keeps the banks; editing the training loop, a defense
+or `core` retrains them. Plug-in files are in the keys already (`attacks.bank.Recipe.key`).
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import logging
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +26,10 @@ from core.io import atomic_write
 
 log = logging.getLogger(__name__)
 
+SOURCE_ROOT = Path(__file__).resolve().parents[1]  # the folder holding this repository's packages
+COMPUTING = ("core", "targets", "defenses", "attacks", "pipeline")  # reports/ and the CLI compute nothing cached
+CODE_OF_KIND = {"model": ("core", "targets", "defenses")}  # every other kind: COMPUTING
+
 
 def content_key(payload: Any) -> str:
     """Stable digest of a JSON-serialisable description."""
@@ -26,14 +37,31 @@ def content_key(payload: Any) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
-class Cache:
-    """Files under `root/<kind>/<key>.<ext>`; a `None` root disables caching (always a miss)."""
+def code_digest(root: Path, packages: Sequence[str]) -> str:
+    """Digest of every `.py` file under `root/<package>` for the given packages: paths and bytes."""
+    h = hashlib.sha256()
+    for package in sorted(packages):
+        for f in sorted((root / package).rglob("*.py")):
+            h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()[:20]
 
-    def __init__(self, root: str | Path | None) -> None:
+
+class Cache:
+    """Files under `root/<kind>/<name>.<ext>`, the name being the key and the digest of the code
+    that computes that kind (`code_root`'s packages, this repository's by default); a `None` root
+    disables caching (always a miss)."""
+
+    def __init__(self, root: str | Path | None, *, code_root: Path = SOURCE_ROOT) -> None:
         self.root = Path(root).expanduser().absolute() if root is not None else None  # the same for every worker
+        self.code_root = code_root
+        self._code: dict[str, str] = {}  # kind -> code digest, read once per cache object
 
     def _path(self, kind: str, key: str, ext: str) -> Path | None:
-        return None if self.root is None else self.root / kind / f"{key}.{ext}"
+        if self.root is None:
+            return None
+        if kind not in self._code:
+            self._code[kind] = code_digest(self.code_root, CODE_OF_KIND.get(kind, COMPUTING))
+        return self.root / kind / f"{content_key([key, self._code[kind]])}.{ext}"
 
     def load_state(self, kind: str, key: str) -> dict[str, torch.Tensor] | None:
         path = self._path(kind, key, "pt")
