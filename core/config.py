@@ -62,7 +62,14 @@ class Config:
 
     def with_overrides(self: C, assignments: typing.Sequence[str]) -> C:
         """Apply `key.sub=value` strings (value parsed as JSON, else taken as a string)."""
-        data = self.to_dict()
+        return type(self).from_dict(type(self).overridden(self.to_dict(), assignments))
+
+    @classmethod
+    def overridden(cls, data: dict[str, Any], assignments: typing.Sequence[str]) -> dict[str, Any]:
+        """`data`, the JSON form of a `cls` (whole or partial, e.g. a profile), with `key.sub=value`
+        assignments applied and their keys checked against the fields, before anything validates:
+        a rule across sections then sees every override at once."""
+        data = json.loads(json.dumps(data))  # a deep copy: the caller's dict is left as it was
         for item in assignments:
             if "=" not in item:
                 raise ConfigError(f"--set {item!r}: expected key=value")
@@ -71,24 +78,20 @@ class Config:
                 value: Any = json.loads(raw)
             except json.JSONDecodeError:
                 value = raw
-            node, tp = data, type(self)
+            node, tp = data, cls
             parts = key.strip().split(".")
             for i, p in enumerate(parts):
                 strict = isinstance(tp, type) and issubclass(tp, Config)
-                if strict and p not in node:
-                    raise ConfigError(f"--set {key}: unknown key {p!r}; known: {sorted(node)}")
+                if strict and p not in (known := {f.name for f in dataclasses.fields(tp) if f.init}):
+                    raise ConfigError(f"--set {key}: unknown key {p!r}; known: {sorted(known)}")
                 if i == len(parts) - 1:
                     node[p] = value
                     break
-                if not strict:  # a free-form dict section (e.g. per-defense settings)
-                    node = node.setdefault(p, {})
-                    tp = dict
-                else:
-                    tp = typing.get_type_hints(tp)[p]
-                    node = node[p]
+                tp = typing.get_type_hints(tp)[p] if strict else dict  # below a strict one: a free-form dict
+                node = node.setdefault(p, {})
                 if not isinstance(node, dict):
                     raise ConfigError(f"--set {key}: {p!r} is not a config section")
-        return type(self).from_dict(data)
+        return data
 
     def digest(self) -> str:
         """Short content hash of the config, for run folder names and cache keys."""

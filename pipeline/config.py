@@ -97,6 +97,11 @@ class AuditConfig(Config):
         for name, settings in self.defense_settings.items():
             require(name in DEFENSES, self, "defense_settings", name, f"unknown defense; known {sorted(DEFENSES)}")
             DEFENSES[name].config_cls.from_dict(settings)  # raises ConfigError naming the bad key
+        if "mia" in self.run.attacks:  # refused now rather than after the bank has trained
+            for name, need in self.mia.models_needed().items():
+                require(self.bank.n_models >= need, self.bank, "n_models", self.bank.n_models,
+                        f"MIA attack {name!r} needs a bank of at least {need} models (the target and {need - 1} "
+                        "shadows); raise --shadows, or leave it out of mia.attacks")
 
     def defense_config(self, name: str) -> Config:
         return DEFENSES[name].config_cls.from_dict(self.defense_settings.get(name, {}))

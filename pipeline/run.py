@@ -41,7 +41,7 @@ def build_config(profile: str, choices: dict[str, dict[str, Any]], overrides: li
     data = load_profile(profile)
     for section, values in choices.items():
         data.setdefault(section, {}).update(values)
-    cfg = from_dict(data).with_overrides(overrides)
+    cfg = from_dict(AuditConfig.overridden(data, overrides))  # every override in before the config validates
     BACKENDS[cfg.compute.backend].check()  # e.g. Ray not installed: bad input, before anything is written
     device = resolve_device(cfg.run.device)  # auto -> what this machine has; an absent GPU is bad input
     if device == cfg.run.device:

@@ -54,6 +54,8 @@ def copy_of(src: Path, tmp_path: Path) -> Path:
     # data that cannot be split: refused before the run folder exists (pipeline/run.py::check_splits)
     (["--set", "split.heldout_frac=0.01"], "too few to split"),
     (["--seed", "-1"], "RunConfig.seed=-1"),
+    # a bank too small for a configured MIA attack: refused before training, not after (attacks/mia/base.py)
+    (["--shadows", "3"], "BankConfig.n_models=3: MIA attack 'shadow' needs a bank of at least 4 models"),
     (["--defense", "dpsgd", "--eps", "1,2,1.0"], "repeats 1.0; give each once"),
     (["--defense", "none,dpsgd,none"], "repeats none; give each once"),
 ])

@@ -75,6 +75,32 @@ def test_overrides() -> None:
         Outer().with_overrides(["inner.rate=5"])
 
 
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Paired(Config):
+    """A rule across sections: inner.names needs at least `epochs` names."""
+
+    epochs: int = 1
+    inner: Inner = dataclasses.field(default_factory=Inner)
+
+    def validate(self) -> None:
+        require(len(self.inner.names) >= self.epochs, self, "epochs", self.epochs, "more than inner.names")
+
+
+def test_overrides_apply_to_a_partial_dict_before_anything_validates() -> None:
+    profile = {"epochs": 3, "inner": {"names": ["a", "b"]}}  # e.g. a flag's choice, invalid until --set fixes it
+    with pytest.raises(ConfigError, match="Paired.epochs=3"):
+        Paired.from_dict(profile).with_overrides(['inner.names=["a","b","c"]'])  # validated before the override
+    data = Paired.overridden(profile, ['inner.names=["a","b","c"]'])
+    assert Paired.from_dict(data) == Paired(epochs=3, inner=Inner(names=("a", "b", "c")))
+    assert profile == {"epochs": 3, "inner": {"names": ["a", "b"]}}  # the caller's dict is left as it was
+    # a section the partial dict lacks is created; its unknown keys are refused as in a whole one
+    assert Paired.overridden({}, ["inner.rate=0.25"]) == {"inner": {"rate": 0.25}}
+    with pytest.raises(ConfigError, match="unknown key 'nope'; known: \\['names', 'rate'\\]"):
+        Paired.overridden({}, ["inner.nope=1"])
+    with pytest.raises(ConfigError, match="'epochs' is not a config section"):
+        Outer.overridden({"epochs": 1}, ["epochs.x=1"])
+
+
 def test_digest_changes_with_content() -> None:
     assert Outer().digest() == Outer().digest()
     assert Outer().digest() != Outer(epochs=4).digest()

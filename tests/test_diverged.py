@@ -22,7 +22,8 @@ from reports.eps_plots import _mark_diverged, ate_eps_plot, mia_eps_plot, plt
 from reports.table import build_table, diverged_notes, to_markdown
 
 PLUGIN = Path(__file__).parent / "plugins" / "diverging.py"
-LIGHT = ("--shadows", "2", "--set", "audit.onerun_canaries=0", "--set", "audit.step.slow_trials=300")
+LIGHT = ("--shadows", "2", "--set", 'mia.attacks=["loss"]', "--set", "audit.onerun_canaries=0",
+         "--set", "audit.step.slow_trials=300")  # a bank of 2 runs the loss attack only
 
 
 pytestmark = pytest.mark.usefixtures("builtin_registry")  # tests/conftest.py

@@ -21,10 +21,12 @@ from attacks.mia.base import MiaAttack, MiaConfig, Query, Signals
 from attacks.mia.evaluate import leave_one_out, metrics
 from attacks.mia.lira import Lira, LiraConfig
 from attacks.mia.lira_rec import LiraRec, LiraRecConfig
+from attacks.mia.registry import MIA_ATTACKS
 from attacks.mia.rmia import Rmia, RmiaConfig
 from attacks.mia.run import MiaRunConfig, run_mia
 from attacks.stats import auc
 from core.errors import ConfigError
+from pipeline.run import build_config
 
 
 def balanced_keep(m: int, n_rec: int, rng: np.random.Generator) -> np.ndarray:
@@ -207,3 +209,26 @@ def test_the_run_seed_draws_the_intervals_and_leaves_the_points() -> None:
     assert (a["auc_lo"], a["auc_hi"]) != (b["auc_lo"], b["auc_hi"])
     again = run_mia(_bank(sig), cfg, seed=0).headline()  # the same seed, the same draws
     assert again.keys() == a.keys() and all(np.array_equal(again[k], a[k], equal_nan=True) for k in a)
+
+
+@pytest.mark.parametrize("name", sorted(MIA_ATTACKS))
+def test_the_bank_size_the_config_asks_for_is_the_one_the_attack_runs_on(name: str) -> None:
+    """`models_needed`, checked before any training, is exactly the bank size below which `run_mia`
+    fails on a balanced bank, with the default run settings (6 leave-one-out targets, 4 pseudo-targets)."""
+    cfg = MiaRunConfig(attacks=(name,), loo_targets=6, n_boot=100, use_resid=False, queries=1, population=False)
+    need = cfg.models_needed()[name]
+
+    def mia(m: int) -> float:
+        sig = dataclasses.replace(grouped(m=m, n_rec=60, per=3, queries=1, seed=3), aug_loss=None, pop_loss=None)
+        return run_mia(_bank(sig), cfg, seed=0).headline()["auc"]
+
+    assert 0 <= mia(need) <= 1
+    # a bank of one model is refused by BankConfig itself: no attack runs without a shadow model
+    refused = (f"MIA attack '{name}' needs a bank of at least {need} models" if need > 2 else
+               "need the target and at least one shadow")
+    if need > 2:
+        with pytest.raises(ConfigError, match="more shadow models|cannot run"):
+            mia(need - 1)
+    with pytest.raises(ConfigError, match=f"BankConfig.n_models={need - 1}: {refused}"):
+        build_config("smoke", {"bank": {"n_models": need - 1}}, [f'mia.attacks=["{name}"]'])
+    assert build_config("smoke", {"bank": {"n_models": need}}, [f'mia.attacks=["{name}"]']).bank.n_models == need

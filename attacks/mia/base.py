@@ -204,6 +204,8 @@ class MiaAttack(abc.ABC):
     name: ClassVar[str]
     config_cls: ClassVar[type[MiaConfig]]
     min_references: ClassVar[int] = 1  # reference (shadow) models the attack needs
+    # whether min_references counts IN and OUT references each: balancing (`balance`) keeps equally many
+    per_side: ClassVar[bool] = True
 
     def __init__(self, config: MiaConfig | None = None) -> None:
         config = self.config_cls() if config is None else config
@@ -214,6 +216,14 @@ class MiaAttack(abc.ABC):
     def references_needed(self) -> int:
         """How many reference models this configuration needs (may depend on the config)."""
         return self.min_references
+
+    def bank_needed(self) -> int:
+        """The fewest bank models (the target included) this configuration runs on. The tightest
+        scoring is a threshold pseudo-target's while model 0 is the target: M - 2 references, of
+        which a balanced bank (every recording in half of the models) leaves at most 2 floor((M - 2) / 2)
+        after balancing, half on each side."""
+        r = self.references_needed()
+        return 2 + (2 * r if self.per_side else r)
 
     def requires(self) -> tuple[str, ...]:
         """Optional signals (names in `OPTIONAL`) this configuration reads."""

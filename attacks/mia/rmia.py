@@ -83,6 +83,7 @@ class Rmia(MiaAttack):
     name = "rmia"
     config_cls = RmiaConfig
     min_references = 1
+    per_side = False  # one reference of either side gives its likelihood ratio
 
     def requires(self) -> tuple[str, ...]:
         return ("pop_loss",) if self.config.population == "heldout" else ()

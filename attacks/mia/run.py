@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from attacks.bank import Bank, BankSignals, FamilyResult, compute_signals
-from attacks.mia.base import Signals
+from attacks.mia.base import MiaAttack, Signals
 from attacks.mia.evaluate import pool, score_levels, selection_auc
 from attacks.mia.registry import MIA_ATTACKS
 from core import schema
@@ -65,6 +65,17 @@ class MiaRunConfig(Config):
         for name, settings in self.attack_settings.items():
             require(name in MIA_ATTACKS, self, "attack_settings", name, f"unknown attack; known {sorted(MIA_ATTACKS)}")
             MIA_ATTACKS[name].config_cls.from_dict(settings)
+
+    def attack(self, name: str) -> MiaAttack:
+        """The configured instance of attack `name`."""
+        cls = MIA_ATTACKS[name]
+        return cls(cls.config_cls.from_dict(self.attack_settings.get(name, {})))
+
+    def models_needed(self) -> dict[str, int]:
+        """The fewest bank models (the target included) each configured attack runs on
+        (`MiaAttack.bank_needed`). The run checks it before training (pipeline/config.py), so a bank
+        too small for an attack is refused at the start, not found out after the bank has trained."""
+        return {name: self.attack(name).bank_needed() for name in self.attacks}
 
 
 def _summary(m: dict[str, Any]) -> dict[str, float]:
@@ -114,8 +125,7 @@ def run_mia(bank: BankSignals, cfg: MiaRunConfig, *, seed: int) -> MiaResult:
     selection: dict[str, float] = {}
     spare = list(range(len(targets), m))  # models whose scores are not in the pooled numbers
     for name in cfg.attacks:
-        cls = MIA_ATTACKS[name]
-        attack = cls(cls.config_cls.from_dict(cfg.attack_settings.get(name, {})))
+        attack = cfg.attack(name)
         n_pseudo = min(cfg.n_pseudo, m - 1 - attack.references_needed())
         if n_pseudo < 1:
             raise ConfigError(f"MIA attack {name!r} needs more shadow models; raise --shadows")
