@@ -54,6 +54,20 @@ class Guarantee:
         return self.epsilon if self.kind != NO_GUARANTEE else None
 
 
+def finite_claim(g: Guarantee) -> Guarantee:
+    """An infinite epsilon (no noise: sigma = 0, a diagnostic run) claims nothing: kind "none", so
+    no audit gives it a verdict, with a note saying why."""
+    if g.kind == NO_GUARANTEE or g.epsilon is None or math.isfinite(g.epsilon):
+        return g
+    note = "; ".join(x for x in (g.note, "no noise, so no finite epsilon: not a privacy claim") if x)
+    return dataclasses.replace(g, kind=NO_GUARANTEE, note=note)
+
+
+def finite_step_claim(eps: float | None) -> float | None:
+    """A per-step epsilon, or None (no claim) when it is infinite."""
+    return eps if eps is not None and math.isfinite(eps) else None
+
+
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class TrainingPlan(Config):
     """What a defense needs to know about the run to calibrate itself.

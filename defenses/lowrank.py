@@ -39,7 +39,16 @@ import torch
 from core.config import Config, require
 from core.schema import CLAIMED
 from defenses.accounting import calibrate, gaussian_step_epsilon, require_accounting
-from defenses.base import Defense, Grads, Guarantee, TrainingPlan, gaussian_draws, matrix_shape
+from defenses.base import (
+    Defense,
+    Grads,
+    Guarantee,
+    TrainingPlan,
+    finite_claim,
+    finite_step_claim,
+    gaussian_draws,
+    matrix_shape,
+)
 
 NOISE_SHAPES = ("full", "diagonal")
 XI_SCALES = ("std", "variance")
@@ -250,14 +259,14 @@ class LowRankDefense(Defense):
             f"sigma={self.sigma:.4g}; no per-sample clipping, a data-dependent noise subspace and "
             "shuffled batches -- no proof covers this mechanism"
         )
-        return Guarantee(
+        return finite_claim(Guarantee(
             kind=CLAIMED, epsilon=self.eps_claimed, delta=self.plan.delta,
             privacy_unit="window", accountant=cfg.accountant, sampler=self.sampler, note=note,
-        )
+        ))
 
     def per_step_claim(self) -> float | None:
         """The paper treats each step as a Gaussian mechanism with noise multiplier sigma."""
-        return gaussian_step_epsilon(noise_multiplier=self.sigma, delta=self.plan.delta)
+        return finite_step_claim(gaussian_step_epsilon(noise_multiplier=self.sigma, delta=self.plan.delta))
 
 
 def uniform_weights(s: torch.Tensor) -> torch.Tensor:

@@ -2,6 +2,7 @@
 post-processing property and its reduction to DP-SGD. Small synthetic parameter dicts only."""
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -158,6 +159,22 @@ def test_dpsgd_needs_a_target_or_a_noise_multiplier() -> None:
         DpSgd(DpSgdConfig(), plan)
     d = DpSgd(DpSgdConfig(noise_multiplier=2.0), plan)
     assert d.sigma == 2.0 and d.guarantee().epsilon > 0 and "set by config" in d.guarantee().note
+
+
+@pytest.mark.parametrize("name", sorted(n for n, cls in DEFENSES.items()
+                                  if "noise_multiplier" in {f.name for f in dataclasses.fields(cls.config_cls)}))
+def test_without_noise_a_gaussian_defense_claims_nothing(name: str) -> None:
+    """sigma = 0 (a diagnostic run: clipping without noise) gives eps = inf, which is no claim at all:
+    kind "none" (so no audit verdict), no per-step claim; any sigma > 0 keeps its finite claim."""
+    cls = DEFENSES[name]
+    silent = cls(cls.config_cls.from_dict({"noise_multiplier": 0.0}), PLAN)
+    g = silent.guarantee()
+    assert g.kind == "none" and g.audited_epsilon is None and "no finite epsilon" in g.note
+    assert silent.per_step_claim() is None
+    noisy = cls(cls.config_cls.from_dict({"noise_multiplier": 0.5}), PLAN)
+    assert noisy.guarantee().kind in ("(eps,delta)-DP", "claimed (unproven)")
+    assert math.isfinite(noisy.guarantee().audited_epsilon) and "no finite epsilon" not in noisy.guarantee().note
+    assert noisy.per_step_claim() == pytest.approx(gaussian_step_epsilon(noise_multiplier=0.5, delta=PLAN.delta))
 
 
 @pytest.mark.parametrize(
