@@ -56,6 +56,10 @@ class Cache:
         self.code_root = code_root
         self._code: dict[str, str] = {}  # kind -> code digest, read once per cache object
 
+    def __getstate__(self) -> dict[str, Any]:
+        # a copy sent to a worker digests the code that worker runs, not the sender's
+        return {"root": self.root, "code_root": self.code_root, "_code": {}}
+
     def _path(self, kind: str, key: str, ext: str) -> Path | None:
         if self.root is None:
             return None

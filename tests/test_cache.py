@@ -2,6 +2,7 @@
 same code, a model survives an edit of code that does not train it, and a bad entry is a miss."""
 from __future__ import annotations
 
+import pickle
 import shutil
 from pathlib import Path
 
@@ -81,3 +82,11 @@ def test_every_package_is_either_in_the_digest_or_computes_nothing_cached() -> N
     packages = {p.parent.name for p in SOURCE_ROOT.glob("*/__init__.py")}
     assert packages == set(COMPUTING) | {"reports"}
     assert all(set(v) <= set(COMPUTING) for v in CODE_OF_KIND.values())
+
+
+def test_a_pickled_cache_digests_the_code_where_it_is_unpickled(tmp_path: Path) -> None:
+    cache = Cache(tmp_path)
+    cache.save_state("job", "k", {"w": torch.zeros(1)})  # fills this object's digest memo
+    copy = pickle.loads(pickle.dumps(cache))
+    assert copy.root == cache.root and copy._code == {}
+    assert copy.load_state("job", "k") is not None  # the same code here: the same entry
