@@ -6,6 +6,7 @@ typo fails before any training starts. `with_overrides` implements `--set key.su
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import types
@@ -69,7 +70,7 @@ class Config:
         """`data`, the JSON form of a `cls` (whole or partial, e.g. a profile), with `key.sub=value`
         assignments applied and their keys checked against the fields, before anything validates:
         a rule across sections then sees every override at once."""
-        data = json.loads(json.dumps(data))  # a deep copy: the caller's dict is left as it was
+        data = copy.deepcopy(data)  # the caller's dict is left as it was
         for item in assignments:
             if "=" not in item:
                 raise ConfigError(f"--set {item!r}: expected key=value")

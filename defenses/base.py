@@ -48,19 +48,18 @@ class Guarantee:
     sampler: str
     note: str = ""
 
+    def __post_init__(self) -> None:
+        # an infinite epsilon (e.g. sigma = 0, a diagnostic run) claims nothing, whichever defense
+        # states it: kind "none", so no audit gives it a verdict, with a note saying why
+        if self.kind != NO_GUARANTEE and self.epsilon is not None and not math.isfinite(self.epsilon):
+            note = "; ".join(x for x in (self.note, "no noise, so no finite epsilon: not a privacy claim") if x)
+            object.__setattr__(self, "kind", NO_GUARANTEE)  # frozen: set once, at construction
+            object.__setattr__(self, "note", note)
+
     @property
     def audited_epsilon(self) -> float | None:
         """The epsilon an audit tests this claim against: None when there is no claim."""
         return self.epsilon if self.kind != NO_GUARANTEE else None
-
-
-def finite_claim(g: Guarantee) -> Guarantee:
-    """An infinite epsilon (no noise: sigma = 0, a diagnostic run) claims nothing: kind "none", so
-    no audit gives it a verdict, with a note saying why."""
-    if g.kind == NO_GUARANTEE or g.epsilon is None or math.isfinite(g.epsilon):
-        return g
-    note = "; ".join(x for x in (g.note, "no noise, so no finite epsilon: not a privacy claim") if x)
-    return dataclasses.replace(g, kind=NO_GUARANTEE, note=note)
 
 
 def finite_step_claim(eps: float | None) -> float | None:

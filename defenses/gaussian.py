@@ -14,7 +14,7 @@ from core.config import Config
 from core.errors import ConfigError
 from core.schema import CLAIMED, PROVEN
 from defenses.accounting import calibrate, gaussian_step_epsilon
-from defenses.base import Defense, Grads, Guarantee, TrainingPlan, finite_claim, finite_step_claim, gaussian_draws
+from defenses.base import Defense, Grads, Guarantee, TrainingPlan, finite_step_claim, gaussian_draws
 
 SAMPLERS = ("poisson", "shuffle")
 _NORM_FLOOR = 1e-6  # keeps the clipping factor finite for zero gradients
@@ -119,10 +119,10 @@ class PoissonGaussianDefense(Defense):
                 f"the {cfg.accountant} accountant assumes Poisson subsampling, but batches were drawn "
                 f"by {self.sampler!r} (fixed size); no tight analysis covers that"
             )
-        return finite_claim(Guarantee(
+        return Guarantee(
             kind=kind, epsilon=self.eps_accounted, delta=self.plan.delta, privacy_unit=self.plan.unit,
             accountant=cfg.accountant, sampler=self.sampler, note="; ".join(notes),
-        ))
+        )
 
     def per_step_claim(self) -> float | None:
         """One step is a Gaussian mechanism on the clipped sum: sensitivity C, std sigma C (no claim

@@ -44,7 +44,6 @@ from defenses.base import (
     Grads,
     Guarantee,
     TrainingPlan,
-    finite_claim,
     finite_step_claim,
     gaussian_draws,
     matrix_shape,
@@ -259,10 +258,10 @@ class LowRankDefense(Defense):
             f"sigma={self.sigma:.4g}; no per-sample clipping, a data-dependent noise subspace and "
             "shuffled batches -- no proof covers this mechanism"
         )
-        return finite_claim(Guarantee(
+        return Guarantee(
             kind=CLAIMED, epsilon=self.eps_claimed, delta=self.plan.delta,
             privacy_unit="window", accountant=cfg.accountant, sampler=self.sampler, note=note,
-        ))
+        )
 
     def per_step_claim(self) -> float | None:
         """The paper treats each step as a Gaussian mechanism with noise multiplier sigma."""
