@@ -49,9 +49,9 @@ def test_signals_validation() -> None:
     with pytest.raises(ValueError):
         Signals(loss=np.ones((2, 3)), keep=np.ones((2, 3), bool), resid=np.ones((2, 4, 2)))
     with pytest.raises(ValueError):
-        Loss().score(synth(m=3, n=20), target=3)
+        Loss().score(synth(m=3, n=20), target=3, seed=0)
     with pytest.raises(ValueError):
-        Lira().score(synth(m=2, n=20), target=0)  # one reference model is too few
+        Lira().score(synth(m=2, n=20), target=0, seed=0)  # one reference model is too few
 
 
 @pytest.mark.parametrize(
@@ -83,12 +83,12 @@ def test_registry_key_is_name_and_file(name: str) -> None:
 def test_lira_and_rmia_beat_loss_when_difficulty_varies() -> None:
     sig = synth(spread=1.0, delta=0.5, noise=0.3, seed=8)
     y = sig.keep[0]
-    a_loss = auc(Loss().score(sig, 0), y)
+    a_loss = auc(Loss().score(sig, 0, seed=0), y)
     assert 0.55 < a_loss < 0.72  # analytic value Phi(0.5 / sqrt(2 (1 + 0.09))) ~ 0.63
-    assert auc(Lira().score(sig, 0), y) > a_loss + 0.15  # analytic ~ Phi(0.5 / (0.3 sqrt 2)) ~ 0.88
-    assert auc(Lira(LiraConfig(mode="offline")).score(sig, 0), y) > a_loss + 0.15
-    assert auc(Rmia().score(sig, 0), y) > a_loss + 0.1
-    assert auc(Shadow(FAST_SHADOW).score(sig, 0), y) > 0.55  # a global rule: about LOSS level
+    assert auc(Lira().score(sig, 0, seed=0), y) > a_loss + 0.15  # analytic ~ Phi(0.5 / (0.3 sqrt 2)) ~ 0.88
+    assert auc(Lira(LiraConfig(mode="offline")).score(sig, 0, seed=0), y) > a_loss + 0.15
+    assert auc(Rmia().score(sig, 0, seed=0), y) > a_loss + 0.1
+    assert auc(Shadow(FAST_SHADOW).score(sig, 0, seed=0), y) > 0.55  # a global rule: about LOSS level
 
 
 @pytest.mark.parametrize("name", sorted(MIA_ATTACKS))
@@ -126,20 +126,31 @@ def test_scores_never_read_keep_of_target(attack) -> None:
     keep = sig.keep.copy()
     keep[2] = np.random.default_rng(0).permutation(keep[2])
     shuffled = dataclasses.replace(sig, keep=keep)
-    np.testing.assert_array_equal(attack.score(sig, 2), attack.score(shuffled, 2))
+    np.testing.assert_array_equal(attack.score(sig, 2, seed=0), attack.score(shuffled, 2, seed=0))
     keep[3] = ~keep[3]  # a reference model's labels do matter (except to LOSS)
     changed = dataclasses.replace(sig, keep=keep)
-    assert attack.name == "loss" or not np.array_equal(attack.score(sig, 2), attack.score(changed, 2))
+    assert attack.name == "loss" or not np.array_equal(attack.score(sig, 2, seed=0), attack.score(changed, 2, seed=0))
+
+
+@pytest.mark.parametrize("attack", VARIANTS, ids=IDS)
+def test_scores_are_reproducible_per_run_seed_and_another_seed_draws_other_references(attack) -> None:
+    sig = synth(m=7, n=600, seed=12)  # 6 references: most examples have unequal IN and OUT counts
+    first = attack.score(sig, 1, seed=3)
+    np.testing.assert_array_equal(first, attack.score(sig, 1, seed=3))
+    if attack.references_needed() == 0:  # LOSS has no references, so nothing to draw
+        np.testing.assert_array_equal(first, attack.score(sig, 1, seed=4))
+    else:  # the run's seed reaches the balancing (and the shadow classifier's subsample)
+        assert not np.array_equal(first, attack.score(sig, 1, seed=4))
 
 
 def test_threshold_is_chosen_without_target_labels() -> None:
     sig = synth(m=8, n=2000, seed=11)
     attack = Lira()
     r = evaluate_attack(attack, sig, 0, n_pseudo=3)["window"]
-    pseudo = shadow_scores(attack, sig, 0, 3)
+    pseudo = shadow_scores(attack, sig, 0, 3, seed=0)
     sub = sig.without(0)
     for p, (s, y) in enumerate(pseudo):  # shadows play target among the other shadows only
-        np.testing.assert_array_equal(s, attack.score(sub, p))
+        np.testing.assert_array_equal(s, attack.score(sub, p, seed=0))
         np.testing.assert_array_equal(y, sub.keep[p])
     pooled_s, pooled_y = np.concatenate([s for s, _ in pseudo]), np.concatenate([y for _, y in pseudo])
     want = threshold_balanced_accuracy(pooled_s, pooled_y)
@@ -161,12 +172,12 @@ def test_recording_level_and_leave_one_out() -> None:
     with pytest.raises(ValueError, match="mix member"):
         evaluate_attack(Lira(), sig, 1, groups=np.arange(3000) // 7)
     loo = leave_one_out(Lira(), sig, [0, 1, 2], groups=groups, n_pseudo=2)
-    s = np.concatenate([Lira().score(sig, t) for t in (0, 1, 2)])
+    s = np.concatenate([Lira().score(sig, t, seed=0) for t in (0, 1, 2)])
     y = np.concatenate([sig.keep[t] for t in (0, 1, 2)])
     assert loo["window"]["auc"] == pytest.approx(auc(s, y))
     assert loo["window"]["n_members"] == int(y.sum())
     thresholds = loo["window"]["thresholds"]
-    pred = np.concatenate([Lira().score(sig, t) >= thr for t, thr in zip((0, 1, 2), thresholds, strict=True)])
+    pred = np.concatenate([Lira().score(sig, t, seed=0) >= thr for t, thr in zip((0, 1, 2), thresholds, strict=True)])
     assert loo["window"]["success"] == pytest.approx(0.5 * (pred[y].mean() + (~pred[~y]).mean()))
     assert loo["window"]["thresholds"][1] == r["window"]["threshold"]
     assert loo["recording"]["n_members"] + loo["recording"]["n_nonmembers"] == 450

@@ -54,7 +54,7 @@ def test_balance_matches_loop(grouped: bool) -> None:
 
 def balanced_refs(sig: Signals, target: int) -> Signals:
     """The references an attack sees for `target` (the interface's balancing, tested above)."""
-    return balance(sig.without(target), balance_rng(sig.n_models, target))
+    return balance(sig.without(target), balance_rng(0, sig.n_models, target))
 
 
 def slow_lira(sig: Signals, target: int, cfg: LiraConfig) -> np.ndarray:
@@ -103,7 +103,7 @@ def test_lira_matches_slow_reference(mode: str, variance: str) -> None:
     sig = synth(m=6, n=300, seed=4)  # 5 references: some examples have no IN or no OUT model
     assert (sig.keep[1:].sum(0) == 0).any() and (sig.keep[1:].sum(0) == 5).any()  # the fallback runs
     cfg = LiraConfig(mode=mode, variance=variance)
-    np.testing.assert_allclose(Lira(cfg).score(sig, 0), slow_lira(sig, 0, cfg), rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(Lira(cfg).score(sig, 0, seed=0), slow_lira(sig, 0, cfg), rtol=1e-9, atol=1e-9)
 
 
 def test_lira_residual_matches_slow_reference() -> None:
@@ -132,7 +132,7 @@ def test_lira_residual_matches_slow_reference() -> None:
     for j in range(sig.n_examples):
         x = sig.resid[0, j]
         want[j] = mvn.logpdf(x, mi[j], ci) - mvn.logpdf(x, mo[j], co)
-    got = Lira(LiraConfig(statistic="residual")).score(sig, 0)
+    got = Lira(LiraConfig(statistic="residual")).score(sig, 0, seed=0)
     np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-8)
 
 
@@ -179,7 +179,7 @@ def test_rmia_matches_slow_reference(cfg: RmiaConfig, with_population: bool) -> 
     if with_population:
         pop = np.exp(np.random.default_rng(1).normal(size=(5, 90)))
         sig = Signals(loss=sig.loss, keep=sig.keep, pop_loss=pop)
-    got, want = Rmia(cfg).score(sig, 0), slow_rmia(sig, 0, cfg, cfg.a)
+    got, want = Rmia(cfg).score(sig, 0, seed=0), slow_rmia(sig, 0, cfg, cfg.a)
     z = 250 if not with_population else 90
     assert np.max(np.abs(got - want)) <= 1.0 / z + 1e-12 and np.mean(np.abs(got - want)) < 1e-3
 
@@ -190,7 +190,8 @@ def test_rmia_tuned_a_is_the_grid_argmax_on_a_reference_model() -> None:
     cfg = RmiaConfig(a_grid=(0.0, 0.25, 0.5, 0.75, 1.0))
     cols = refs.valid[0]  # the first reference model plays target where it is usable
     plain = Signals(loss=np.where(refs.valid, refs.loss, 0.0), keep=refs.keep, valid=refs.valid)
-    aucs = [auc(Rmia(RmiaConfig(tune_a=False, a=a)).score(plain, 0)[cols], refs.keep[0][cols])
+    aucs = [auc(Rmia(RmiaConfig(tune_a=False, a=a)).score(plain, 0, seed=0)[cols], refs.keep[0][cols])
             for a in cfg.a_grid]
-    assert Rmia(cfg).tune_a(refs) == cfg.a_grid[int(np.argmax(aucs))]
+    # scoring `plain` balances with this stream, which tune_a then uses for reference 0 playing target
+    assert Rmia(cfg).tune_a(refs, balance_rng(0, refs.n_models, 0)) == cfg.a_grid[int(np.argmax(aucs))]
     assert max(aucs) - min(aucs) > 1e-4  # the grid matters on this data, so the test can fail

@@ -60,7 +60,7 @@ class KeepOnly(MiaAttack):
     name = "keep_only"
     config_cls = KeepOnlyConfig
 
-    def _score(self, query: Query, refs: Signals) -> np.ndarray:
+    def _score(self, query: Query, refs: Signals, rng: np.random.Generator) -> np.ndarray:
         weights = 1.0 + np.arange(refs.n_models)[:, None] / 100.0  # (K,) -> (K, 1): pattern, then count
         return (refs.keep * weights).sum(axis=0)
 
@@ -70,12 +70,13 @@ def test_an_attack_reading_only_the_reference_keep_matrix_is_at_chance() -> None
     m, n_rec = 8, 1500
     sig = Signals(loss=np.ones((m, n_rec)), keep=balanced_keep(m, n_rec, rng), groups=np.arange(n_rec))
     targets = [0, 1, 2, 3]
-    s = np.concatenate([KeepOnly().score(sig, t) for t in targets])
+    s = np.concatenate([KeepOnly().score(sig, t, seed=0) for t in targets])
     y = np.concatenate([sig.keep[t] for t in targets])
     # 6000 pooled scores: the sd of a null AUC is about 0.008; tolerance 0.03 (about 4 sd)
     assert abs(auc(s, y) - 0.5) < 0.03
     # without balancing the same statistic is a near-perfect (inverted) membership oracle
-    raw = np.concatenate([KeepOnly()._score(Query.of(sig, t), sig.without(t)) for t in targets])
+    raw = np.concatenate([KeepOnly()._score(Query.of(sig, t), sig.without(t), np.random.default_rng(t))
+                          for t in targets])
     assert auc(raw, y) < 0.1
 
 
@@ -83,17 +84,19 @@ def test_an_attack_reading_only_the_reference_keep_matrix_is_at_chance() -> None
 def test_augmented_queries_average_out_query_noise() -> None:
     sig = grouped(m=64, delta=0.25, noise=0.5, seed=1)  # 64 models: little fitting error
     y = sig.keep[0]
-    single = auc(Lira(LiraConfig(queries="single")).score(sig, 0), y)
-    per_query = auc(Lira(LiraConfig(queries="per_query")).score(sig, 0), y)
-    multi = auc(Lira(LiraConfig(queries="multivariate")).score(sig, 0), y)
+    single = auc(Lira(LiraConfig(queries="single")).score(sig, 0, seed=0), y)
+    per_query = auc(Lira(LiraConfig(queries="per_query")).score(sig, 0, seed=0), y)
+    multi = auc(Lira(LiraConfig(queries="multivariate")).score(sig, 0, seed=0), y)
     # window-level signal delta against query noise 0.5 (1 query) or 0.5 / 2 (mean of 4): analytic
-    # AUCs Phi(0.25 / (0.5 sqrt 2)) = 0.64 and Phi(0.25 / (0.25 sqrt 2)) = 0.76, less a little fitting
-    # error; 2000 windows: the sd of an AUC is about 0.012, tolerance 0.04
+    # AUCs Phi(0.25 / (0.5 sqrt 2)) = 0.64 and Phi(0.25 / (0.25 sqrt 2)) = 0.76. The fitted Gaussians
+    # (32 references a side) only lose power: over balancing seeds 0-7 the AUCs were 0.614-0.619 and
+    # 0.719-0.722. 2000 windows: the sd of an AUC is about 0.012, so 0.03 above (2.5 sd) and 0.06 below.
     assert single < per_query - 0.05 and single < multi - 0.05
-    assert abs(single - stats.norm.cdf(0.25 / (0.5 * np.sqrt(2)))) < 0.04
-    assert abs(per_query - stats.norm.cdf(0.25 / (0.25 * np.sqrt(2)))) < 0.04
+    for got, analytic in ((single, stats.norm.cdf(0.25 / (0.5 * np.sqrt(2)))),
+                          (per_query, stats.norm.cdf(0.25 / (0.25 * np.sqrt(2))))):
+        assert analytic - 0.06 < got < analytic + 0.03
     with pytest.raises(ValueError, match="aug_loss"):
-        Lira(LiraConfig(queries="per_query")).score(dataclasses.replace(sig, aug_loss=None), 0)
+        Lira(LiraConfig(queries="per_query")).score(dataclasses.replace(sig, aug_loss=None), 0, seed=0)
 
 
 def test_recording_level_lira_reaches_the_analytic_auc_of_a_recording_mean() -> None:
@@ -108,23 +111,23 @@ def test_recording_level_lira_reaches_the_analytic_auc_of_a_recording_mean() -> 
     assert res["auc"] > window_then_mean["auc"] - 0.02
     with pytest.raises(ValueError, match="recording-level membership"):
         mixed = dataclasses.replace(sig, groups=np.arange(sig.n_examples) // (per + 3))
-        LiraRec().score(mixed, 0)
+        LiraRec().score(mixed, 0, seed=0)
     with pytest.raises(ValueError, match="groups"):
-        LiraRec().score(dataclasses.replace(sig, groups=None), 0)
-    off = LiraRec(LiraRecConfig(mode="offline")).score(sig, 0)
+        LiraRec().score(dataclasses.replace(sig, groups=None), 0, seed=0)
+    off = LiraRec(LiraRecConfig(mode="offline")).score(sig, 0, seed=0)
     assert auc(off, sig.keep[0]) > 0.7
 
 
 def test_rmia_with_a_heldout_population_scores_nonmembers_uniformly() -> None:
     sig = grouped(n_rec=300, per=1, delta=0.4, noise=0.3, seed=3)
     y = sig.keep[0]
-    held = Rmia(RmiaConfig(population="heldout")).score(sig, 0)
-    pool = Rmia(RmiaConfig(population="pool")).score(sig, 0)
+    held = Rmia(RmiaConfig(population="heldout")).score(sig, 0, seed=0)
+    pool = Rmia(RmiaConfig(population="pool")).score(sig, 0, seed=0)
     # a non-member's ratio is distributed like a population point's: its score ~ U(0, 1)
     assert abs(held[~y].mean() - 0.5) < 0.06
     assert auc(held, y) > 0.7 and abs(auc(held, y) - auc(pool, y)) < 0.05
     with pytest.raises(ValueError, match="pop_loss"):
-        Rmia(RmiaConfig(population="heldout")).score(dataclasses.replace(sig, pop_loss=None), 0)
+        Rmia(RmiaConfig(population="heldout")).score(dataclasses.replace(sig, pop_loss=None), 0, seed=0)
 
 
 # -- intervals and resolution --------------------------------------------------------------------------
@@ -200,7 +203,7 @@ def test_headline_is_chosen_on_unscored_models_without_the_target_labels() -> No
 
 def test_the_run_seed_draws_the_intervals_and_leaves_the_points() -> None:
     """Each run seed resamples recordings from its own stream: with --seeds N the seeds' intervals
-    are independent draws, while every point estimate (no randomness in it) stays the same."""
+    are independent draws, while a point estimate without randomness (LOSS) stays the same."""
     sig = grouped(n_rec=60, per=5, delta=0.15, noise=0.3, seed=7)
     cfg = MiaRunConfig(attacks=("loss",), loo_targets=3, n_pseudo=2, n_boot=100, use_resid=False,
                        headline="loss")
@@ -209,6 +212,10 @@ def test_the_run_seed_draws_the_intervals_and_leaves_the_points() -> None:
     assert (a["auc_lo"], a["auc_hi"]) != (b["auc_lo"], b["auc_hi"])
     again = run_mia(_bank(sig), cfg, seed=0).headline()  # the same seed, the same draws
     assert again.keys() == a.keys() and all(np.array_equal(again[k], a[k], equal_nan=True) for k in a)
+    # an attack with references draws them from the run seed too (the balancing), so its points move
+    lira = dataclasses.replace(cfg, attacks=("lira",), headline="lira")
+    a, b = (run_mia(_bank(sig), lira, seed=s).headline() for s in (0, 1))
+    assert a["auc"] != b["auc"]
 
 
 @pytest.mark.parametrize("name", sorted(MIA_ATTACKS))

@@ -20,7 +20,11 @@ The base class enforces the threat model structurally, before any attack sees th
    non-members; `tests/test_mia.py` checks that an attack reading only it scores AUC 0.5. Random
    (not lowest-index) dropping matters: the identity of the dropped model would otherwise leak.
    Draws are per (model, recording) when `groups` is given, so a recording's windows keep the same
-   references, and seeded by (M, target), so scores are reproducible.
+   references. They come from the run's seed, M and the target (`balance_rng`), the same stream for
+   every attack, so attacks are compared on the same references, and a run with another seed draws
+   other ones.
+3. An attack with randomness of its own draws it from `rng`, a generator derived from the run's seed,
+   the attack's name, M and the target.
 Higher score = more likely member.
 """
 from __future__ import annotations
@@ -33,8 +37,8 @@ import numpy as np
 
 from core.config import Config
 from core.errors import ConfigError
+from core.seeds import np_rng
 
-_BALANCE_SEED = 0x6D1A  # the balancing draws: a fixed stream per (n_models, target)
 OPTIONAL = ("resid", "aug_loss", "groups", "pop_loss")  # signals an attack may require
 
 
@@ -193,9 +197,9 @@ def balance(refs: Signals, rng: np.random.Generator) -> Signals:
                    aug_loss=masked(refs.aug_loss), groups=refs.groups, pop_loss=refs.pop_loss, valid=valid)
 
 
-def balance_rng(n_models: int, target: int) -> np.random.Generator:
-    """The balancing stream of one (signals, target) pair."""
-    return np.random.default_rng([_BALANCE_SEED, n_models, target])
+def balance_rng(seed: int, n_models: int, target: int) -> np.random.Generator:
+    """The balancing stream of one (signals, target) pair under the run's seed, shared by every attack."""
+    return np_rng(seed, "mia", "balance", n_models, target)
 
 
 class MiaAttack(abc.ABC):
@@ -229,8 +233,9 @@ class MiaAttack(abc.ABC):
         """Optional signals (names in `OPTIONAL`) this configuration reads."""
         return ()
 
-    def score(self, signals: Signals, target: int) -> np.ndarray:
-        """(N,) membership scores of every example for model `target`; never reads keep[target]."""
+    def score(self, signals: Signals, target: int, *, seed: int) -> np.ndarray:
+        """(N,) membership scores of every example for model `target`; never reads keep[target].
+        seed: the run's seed, from which the balancing draws and the attack's own randomness come."""
         if not 0 <= target < signals.n_models:
             raise ValueError(f"target={target} out of range for {signals.n_models} models")
         refs = signals.without(target)
@@ -242,12 +247,14 @@ class MiaAttack(abc.ABC):
             if getattr(signals, name) is None:
                 raise ValueError(f"{self.name} with this config needs the {name!r} signals")
         if self.references_needed() > 0:
-            refs = balance(refs, balance_rng(signals.n_models, target))
-        out = np.asarray(self._score(Query.of(signals, target), refs), dtype=np.float64)
+            refs = balance(refs, balance_rng(seed, signals.n_models, target))
+        rng = np_rng(seed, "mia", self.name, signals.n_models, target)
+        out = np.asarray(self._score(Query.of(signals, target), refs, rng), dtype=np.float64)
         if out.shape != (signals.n_examples,) or not np.all(np.isfinite(out)):
             raise RuntimeError(f"{self.name} returned bad scores: shape {out.shape}, finite check failed")
         return out
 
     @abc.abstractmethod
-    def _score(self, query: Query, refs: Signals) -> np.ndarray:
-        """Scores from the target's query signals and the balanced reference signals."""
+    def _score(self, query: Query, refs: Signals, rng: np.random.Generator) -> np.ndarray:
+        """Scores from the target's query signals and the balanced reference signals; any random
+        draw comes from `rng`."""

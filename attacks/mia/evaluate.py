@@ -40,9 +40,10 @@ DEFAULT_FPRS = (0.01, 0.001)
 
 
 def shadow_scores(
-    attack: MiaAttack, signals: Signals, target: int, n_pseudo: int = 4
+    attack: MiaAttack, signals: Signals, target: int, n_pseudo: int = 4, *, seed: int
 ) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(scores, labels) of the attack against up to n_pseudo shadow models, never using `target`."""
+    """(scores, labels) of the attack against up to n_pseudo shadow models, never using `target`;
+    seed: the run's (`MiaAttack.score`)."""
     sub = signals.without(target)  # the target model (and its keep row) is gone entirely
     n = min(n_pseudo, sub.n_models)
     if n < 1 or sub.n_models - 1 < attack.references_needed():
@@ -50,7 +51,7 @@ def shadow_scores(
             f"{attack.name}: choosing a threshold on shadows needs >= {attack.references_needed() + 1} "
             f"shadow models besides the target, got {sub.n_models}"
         )
-    return [(attack.score(sub, p), sub.keep[p]) for p in range(n)]
+    return [(attack.score(sub, p, seed=seed), sub.keep[p]) for p in range(n)]
 
 
 def _group(scores: np.ndarray, labels: np.ndarray, groups: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -87,11 +88,13 @@ def _with_groups(signals: Signals, groups: np.ndarray | None) -> Signals:
     return dataclasses.replace(signals, groups=groups)
 
 
-def score_levels(attack: MiaAttack, signals: Signals, target: int, n_pseudo: int) -> dict[str, Scored]:
+def score_levels(attack: MiaAttack, signals: Signals, target: int, n_pseudo: int, *,
+                 seed: int) -> dict[str, Scored]:
     """Per level ("window", and "recording" when signals carry groups): the target's scores and
-    labels, the shadow-chosen threshold, and the shadow pool's balanced accuracy and AUC there."""
-    scores, labels = attack.score(signals, target), signals.keep[target]
-    pseudo = shadow_scores(attack, signals, target, n_pseudo)
+    labels, the shadow-chosen threshold, and the shadow pool's balanced accuracy and AUC there.
+    seed: the run's, from which every attack draw comes (`MiaAttack.score`)."""
+    scores, labels = attack.score(signals, target, seed=seed), signals.keep[target]
+    pseudo = shadow_scores(attack, signals, target, n_pseudo, seed=seed)
     groups = signals.groups
     units = np.arange(signals.n_examples) if groups is None else groups
     levels = {"window": ((scores, labels, units), pseudo)}
@@ -171,7 +174,7 @@ def evaluate_attack(
 
     Each level has the keys of `metrics` plus threshold, shadow_success and shadow_auc.
     """
-    scored = score_levels(attack, _with_groups(signals, groups), target, n_pseudo)
+    scored = score_levels(attack, _with_groups(signals, groups), target, n_pseudo, seed=seed)
     out: dict = {"attack": attack.name, "target": int(target)}
     for level, m in pool([scored], fprs=fprs, alpha=alpha, n_boot=n_boot, seed=seed).items():
         out[level] = {**m, "threshold": m["thresholds"][0]}
@@ -188,19 +191,20 @@ def leave_one_out(
     if len(targets) == 0 or len(set(targets)) != len(targets):
         raise ValueError(f"targets must be distinct and non-empty, got {list(targets)}")
     signals = _with_groups(signals, groups)
-    per_target = [score_levels(attack, signals, int(t), n_pseudo) for t in targets]
+    per_target = [score_levels(attack, signals, int(t), n_pseudo, seed=seed) for t in targets]
     out: dict = {"attack": attack.name, "targets": [int(t) for t in targets]}
     return {**out, **pool(per_target, fprs=fprs, alpha=alpha, n_boot=n_boot, seed=seed)}
 
 
-def selection_auc(attack: MiaAttack, signals: Signals, exclude: Sequence[int], pseudo: Sequence[int]) -> dict:
+def selection_auc(attack: MiaAttack, signals: Signals, exclude: Sequence[int], pseudo: Sequence[int], *,
+                  seed: int) -> dict:
     """Per level, the AUC of `attack` pooled over the models `pseudo` playing target, with the models
     in `exclude` removed from the signals entirely (their keep rows are never read): the statistic on
     which the headline attack is chosen without the labels of the scored targets."""
     keepers = [m for m in range(signals.n_models) if m not in set(exclude)]
     sub = signals.select(keepers)
     pos = [keepers.index(p) for p in pseudo]
-    runs = [(attack.score(sub, p), sub.keep[p]) for p in pos]
+    runs = [(attack.score(sub, p, seed=seed), sub.keep[p]) for p in pos]
     out = {"window": auc(np.concatenate([s for s, _ in runs]), np.concatenate([y for _, y in runs]))}
     if signals.groups is not None:
         rec = [_group(s, y, signals.groups) for s, y in runs]

@@ -73,7 +73,7 @@ class Lira(MiaAttack):
             return ("resid",)
         return ("aug_loss",) if self.config.queries in ("per_query", "multivariate") else ()
 
-    def _score(self, query: Query, refs: Signals) -> np.ndarray:
+    def _score(self, query: Query, refs: Signals, rng: np.random.Generator) -> np.ndarray:
         cfg = self.config
         ins, outs = refs.sides()
         if cfg.statistic == "residual":

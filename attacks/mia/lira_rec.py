@@ -65,7 +65,7 @@ class LiraRec(MiaAttack):
     def requires(self) -> tuple[str, ...]:
         return ("groups", "aug_loss") if self.config.queries == "augmented" else ("groups",)
 
-    def _score(self, query: Query, refs: Signals) -> np.ndarray:
+    def _score(self, query: Query, refs: Signals, rng: np.random.Generator) -> np.ndarray:
         cfg = self.config
         assert refs.groups is not None  # checked by MiaAttack.score
         ins, outs = refs.sides()

@@ -24,5 +24,5 @@ class Loss(MiaAttack):
     config_cls = LossConfig
     min_references = 0
 
-    def _score(self, query: Query, refs: Signals) -> np.ndarray:
+    def _score(self, query: Query, refs: Signals, rng: np.random.Generator) -> np.ndarray:
         return -query.loss

@@ -32,7 +32,7 @@ import dataclasses
 
 import numpy as np
 
-from attacks.mia.base import MiaAttack, MiaConfig, Query, Signals, balance, balance_rng
+from attacks.mia.base import MiaAttack, MiaConfig, Query, Signals, balance
 from attacks.stats import auc
 from core.config import require
 
@@ -102,9 +102,9 @@ class Rmia(MiaAttack):
         return cfg.population == "heldout" or (cfg.population == "auto" and cfg.mode == "offline"
                                                 and query.pop_loss is not None and refs.pop_loss is not None)
 
-    def _score(self, query: Query, refs: Signals) -> np.ndarray:
+    def _score(self, query: Query, refs: Signals, rng: np.random.Generator) -> np.ndarray:
         tau2 = self.tau2(refs)
-        a = self.tune_a(refs) if self.config.mode == "offline" else self.config.a
+        a = self.tune_a(refs, rng) if self.config.mode == "offline" else self.config.a
         heldout = self._heldout(query, refs)
         ref_means = self._ref_means(_logp(refs.loss, tau2), refs.sides())
         pop = None
@@ -113,8 +113,9 @@ class Rmia(MiaAttack):
             pop = (_logp(query.pop_loss, tau2), self._pop_means(_logp(refs.pop_loss, tau2), ref_means[2]))
         return self._scores_for(_logp(query.loss, tau2), ref_means, a, pop)
 
-    def tune_a(self, refs: Signals) -> float:
-        """Offline `a` maximizing the mean AUC when reference models play target among the others."""
+    def tune_a(self, refs: Signals, rng: np.random.Generator) -> float:
+        """Offline `a` maximizing the mean AUC when reference models play target among the others;
+        `rng` re-balances the references without the one playing target (in turn, one stream)."""
         cfg = self.config
         if not cfg.tune_a or refs.n_models < 2:
             return float(cfg.a)
@@ -126,7 +127,7 @@ class Rmia(MiaAttack):
             labels = refs.keep[p][cols]
             if labels.all() or not labels.any():
                 continue
-            others = balance(refs.without(p), balance_rng(refs.n_models, p))  # p's labels must not leak
+            others = balance(refs.without(p), rng)  # p's labels must not leak
             ref_means = self._ref_means(_logp(others.loss, tau2), others.sides())
             query = Query.of(refs, p)
             pop = None

@@ -115,7 +115,8 @@ def _signals(bank: BankSignals, cfg: MiaRunConfig) -> Signals:
 def run_mia(bank: BankSignals, cfg: MiaRunConfig, *, seed: int) -> MiaResult:
     """Evaluate every configured attack on the bank's signals and choose the headline attack.
 
-    seed: the run's seed; the recording bootstrap of every interval draws from it (`pool`).
+    seed: the run's seed; the references' balancing, every attack's own draws (`MiaAttack.score`) and
+    the recording bootstrap of every interval (`pool`) come from it.
     """
     signals = _signals(bank, cfg)
     m = signals.n_models
@@ -132,11 +133,11 @@ def run_mia(bank: BankSignals, cfg: MiaRunConfig, *, seed: int) -> MiaResult:
         pick = spare or list(range(1, 1 + n_pseudo))
         try:
             # each target is scored once: model 0's own numbers are the pool of its scores alone
-            per_target = [score_levels(attack, signals, t, n_pseudo) for t in targets]
+            per_target = [score_levels(attack, signals, t, n_pseudo, seed=seed) for t in targets]
             one = pool(per_target[:1], n_boot=cfg.n_boot, seed=seed)
             pooled = pool(per_target, n_boot=cfg.n_boot, seed=seed)
             if cfg.headline == "auto":
-                selection[name] = selection_auc(attack, signals, [0], pick)[cfg.headline_level]
+                selection[name] = selection_auc(attack, signals, [0], pick, seed=seed)[cfg.headline_level]
         except ValueError as exc:  # too few shadow models on one side of some example
             raise ConfigError(f"MIA attack {name!r} cannot run on {m} models ({exc}); raise --shadows") from exc
         for level in LEVELS:

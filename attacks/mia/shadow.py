@@ -13,8 +13,9 @@ Departures: the paper trains one attack model per class on the full prediction v
 has no classes and its raw prediction carries no membership information without the label, so the
 features are the error magnitudes (the label is implicit in the residual). Training rows are a
 uniform subsample (at most `max_train_rows`) of the usable (shadow model, example) pairs, which the
-interface balanced so that every example contributes as many IN rows as OUT rows. Randomness comes
-from `seed` via a fresh numpy Generator per call, so scores are reproducible. Like the paper's, the
+interface balanced so that every example contributes as many IN rows as OUT rows. The subsample and
+the classifier's own randomness come from the `rng` the interface derives from the run's seed, so
+scores are reproducible and another seed draws another subsample. Like the paper's, the
 classifier is global (one threshold surface for every example); per-example calibration is LiRA's job.
 """
 from __future__ import annotations
@@ -38,7 +39,7 @@ class ShadowConfig(MiaConfig):
     c: offset of log(loss + c), relative to the median loss of the shadows. use_resid: add residual
     features when residuals exist; use_aug: add yaw-query losses when they exist. max_iter: boosting
     iterations / solver iterations. n_threads: OpenMP / BLAS threads while fitting (1 by default:
-    oversubscribed shared cores slow boosting down a lot). seed: randomness.
+    oversubscribed shared cores slow boosting down a lot).
     """
 
     classifier: str = "gbdt"
@@ -48,7 +49,6 @@ class ShadowConfig(MiaConfig):
     use_aug: bool = True
     max_iter: int = 100
     n_threads: int = 1
-    seed: int = 0
 
     def validate(self) -> None:
         require(
@@ -66,9 +66,8 @@ class Shadow(MiaAttack):
     config_cls = ShadowConfig
     min_references = 1
 
-    def _score(self, query: Query, refs: Signals) -> np.ndarray:
+    def _score(self, query: Query, refs: Signals, rng: np.random.Generator) -> np.ndarray:
         cfg = self.config
-        rng = np.random.default_rng(cfg.seed)
         usable = refs.usable
         med = float(np.median(refs.loss[usable]))
         c = cfg.c * med if med > 0 else cfg.c
