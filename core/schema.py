@@ -11,6 +11,7 @@ from __future__ import annotations
 UTILITY = "utility"  # the target's utility on held-out recordings
 UTILITY_NAIVE = "utility.naive"  # the constant-speed baseline on the same recordings
 UTILITY_BANK = "utility.bank"  # mean and sd of the utility over every model of the bank
+CLIPPING = "clipping"  # how much per-row clipping shortened the bank's steps (mean and sd over the bank)
 GUARANTEE = "guarantee"  # the defense's claim, as data
 RUN = "run"  # bookkeeping of one job: model size, steps, wall time, cache use
 MIA_BEST = "mia.best"  # the headline membership attack of a row
@@ -109,6 +110,12 @@ SOURCES: dict[str, tuple[str, str]] = {
     "rte": (UTILITY, "rte"),
     "vel_rmse": (UTILITY, "vel_rmse"),
     "ate_naive": ATE_NAIVE,
+    "clipped_frac": (CLIPPING, "clipped_frac"),
+    "clipped_frac_sd": (CLIPPING, "clipped_frac_sd"),
+    "clip_ratio_first": (CLIPPING, "ratio_first"),
+    "clip_ratio": (CLIPPING, "ratio_last"),
+    "clip_ratio_sd": (CLIPPING, "ratio_last_sd"),
+    "clip_rows": (CLIPPING, "rows"),
     "model": (RUN, "model"),
     "wall_s": WALL_S,
     "diverged": DIVERGED,
@@ -120,29 +127,29 @@ COLUMNS = ["defense", "eps_target", "delta", "guarantee", "privacy_unit", "eps_c
            "mia_tpr_01pct", "mia_fpr_min", "mia_nonmembers", "mia_nonmember_recordings", "gia_attack",
            "gia_similarity", "gia_success", "gia_success_lo", "gia_success_hi", "gia_n", "tra_success",
            "tra_success_lo", "tra_success_hi", "tra_advantage", "tra_advantage_lo", "tra_advantage_hi", "tra_n",
-           "tra_p", "ate", "ate_sd", "ate_euclid", "rte", "vel_rmse", "seeds", "wall_s", "ate_naive", "model",
-           "diverged"]
+           "tra_p", "ate", "ate_sd", "ate_euclid", "rte", "vel_rmse", "seeds", "wall_s", "ate_naive", "clipped_frac",
+           "clipped_frac_sd", "clip_ratio_first", "clip_ratio", "clip_ratio_sd", "clip_rows", "model", "diverged"]
 FRACTIONS = {"mia_success", "mia_success_lo", "mia_success_hi", "mia_tpr_1pct", "mia_tpr_1pct_lo",
              "mia_tpr_1pct_hi", "mia_tpr_01pct", "mia_fpr_min", "gia_success", "gia_success_lo", "gia_success_hi",
              "tra_success", "tra_success_lo", "tra_success_hi", "tra_advantage", "tra_advantage_lo",
-             "tra_advantage_hi"}
+             "tra_advantage_hi", "clipped_frac", "clipped_frac_sd"}
 # the Markdown and LaTeX summary tables' columns, in order (table.csv has every column of COLUMNS)
 SUMMARY = ["defense", "eps_target", "guarantee", "eps_claimed", "eps_step_claimed", "eps_lb_step",
            "eps_lb_step_max", "eps_lb_step_gdp", "verdict_step", "eps_lb_onerun", "eps_lb_onerun_max",
            "verdict_onerun", "mia_attack", "mia_success", "mia_auc", "mia_tpr_1pct", "mia_fpr_min",
            "mia_nonmembers", "mia_nonmember_recordings", "gia_attack", "gia_similarity", "gia_success", "gia_n",
            "tra_success", "tra_advantage", "tra_p", "tra_n", "ate", "ate_sd", "ate_euclid", "ate_naive", "rte",
-           "vel_rmse", "model", "diverged"]
+           "vel_rmse", "clipped_frac", "clip_ratio", "model", "diverged"]
 # settings and ceilings, not measurements: no spread shown
 NO_STD = {"eps_target", "eps_claimed", "eps_step_claimed", "eps_lb_step_max", "eps_lb_onerun_max", "wall_s",
-          "mia_fpr_min", "mia_nonmembers", "mia_nonmember_recordings", "gia_n", "tra_n"}
+          "mia_fpr_min", "mia_nonmembers", "mia_nonmember_recordings", "gia_n", "tra_n", "clip_rows"}
 # the columns of the one-line status the CLI prints as each job finishes; a bound comes with its
 # ceiling and a rate with its sample size, as in the tables
 STATUS = ["privacy_unit", "eps_lb_step", "verdict_step", "eps_lb_onerun", "verdict_onerun", "mia_auc",
-          "gia_success", "tra_advantage", "tra_p", "ate", "wall_s", "diverged"]
+          "gia_success", "tra_advantage", "tra_p", "ate", "clipped_frac", "wall_s", "diverged"]
 CEILINGS = {"eps_lb_step": "eps_lb_step_max", "eps_lb_onerun": "eps_lb_onerun_max"}
 SAMPLE_SIZES = {"mia_auc": ("mia_nonmembers", "non-member scores"), "gia_success": ("gia_n", "windows"),
-                "tra_advantage": ("tra_n", "pairs")}
+                "tra_advantage": ("tra_n", "pairs"), "clipped_frac": ("clip_rows", "rows per model")}
 # 95% intervals shown next to a column in the Markdown and LaTeX tables
 INTERVALS = {"mia_success": ("mia_success_lo", "mia_success_hi"), "mia_auc": ("mia_auc_lo", "mia_auc_hi"),
              "mia_tpr_1pct": ("mia_tpr_1pct_lo", "mia_tpr_1pct_hi"),

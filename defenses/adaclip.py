@@ -119,7 +119,9 @@ class AdaClip(PoissonGaussianDefense):
                 f"{self.name}: gradient names {sorted(grads)} differ from the state's {sorted(self.mean)}"
             )
         m, b = self.mean, self.scale
-        factors = clip_factors(self._transformed_norms(grads, batch), cfg.clip_norm)  # (B,)
+        norms = self._transformed_norms(grads, batch)  # (B,)
+        self._clip_ratios = norms / cfg.clip_norm
+        factors = clip_factors(norms, cfg.clip_norm)  # (B,)
         # sum_i f_i (g_i - m) / b = (sum_i f_i g_i - m sum_i f_i) / b, without a (B, d) copy of w
         f_sum = factors.sum()
         w_sum = {p: (s - f_sum * m[p]) / b[p] for p, s in weighted_sum(grads, factors).items()}

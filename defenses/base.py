@@ -136,6 +136,7 @@ class Defense(abc.ABC):
     sampler: ClassVar[str] = "shuffle"  # "poisson" or "shuffle": how training draws batches
     takes_eps: ClassVar[bool] = True  # calibrated to a target epsilon (False: one row, no eps)
     costly_draws: ClassVar[bool] = False  # release_samples decomposes a matrix per draw (audit caps trials)
+    _clip_ratios: torch.Tensor | None = None  # set by a release that clips rows (`clip_ratios`)
 
     def __init__(self, config: Config, plan: TrainingPlan) -> None:
         if not isinstance(config, self.config_cls):
@@ -173,6 +174,14 @@ class Defense(abc.ABC):
         threshold of a mean-gradient defense); None when the defense has none. The step audit sizes
         its canary with it."""
         return None
+
+    def clip_ratios(self) -> torch.Tensor | None:
+        """(B,) per row of the most recent `release`: the norm the defense bounds (in the space it
+        clips in) over its bound C; a row above 1 was scaled down. None when the defense clips no
+        rows or has not released yet. The training loop summarizes it (how much clipping shortened
+        the steps); a defense that clips rows sets `self._clip_ratios` in `release`, from the norms
+        it computes anyway."""
+        return self._clip_ratios
 
     def subspace_rank(self) -> int | None:
         """The rank k when the release lies in a rank-k subspace per tensor; None otherwise."""

@@ -70,12 +70,13 @@ def add_noise(sums: Grads, std: float, generator: torch.Generator) -> Grads:
 
 
 def clipped_release(grads: Grads, clip: float, sigma: float, b_exp: int, who: str,
-                    generator: torch.Generator) -> Grads:
-    """DP-SGD's release: (sum_i min(1, C / ||g_i||) g_i + N(0, sigma^2 C^2 I)) / B_exp per tensor."""
+                    generator: torch.Generator) -> tuple[Grads, torch.Tensor]:
+    """DP-SGD's release: (sum_i min(1, C / ||g_i||) g_i + N(0, sigma^2 C^2 I)) / B_exp per tensor,
+    and each row's ||g_i|| / C (B,)."""
     batch = per_sample_batch(grads, who)
-    factors = clip_factors(per_sample_norms(grads, batch), clip)  # (B,)
-    noised = add_noise(weighted_sum(grads, factors), sigma * clip, generator)
-    return dict(zip(noised, torch._foreach_div(list(noised.values()), float(b_exp)), strict=True))
+    norms = per_sample_norms(grads, batch)  # (B,)
+    noised = add_noise(weighted_sum(grads, clip_factors(norms, clip)), sigma * clip, generator)
+    return dict(zip(noised, torch._foreach_div(list(noised.values()), float(b_exp)), strict=True)), norms / clip
 
 
 def clipped_sum_at(grads: Grads, clip: float, param: str, index: int, who: str) -> float:
@@ -140,8 +141,9 @@ class ClippedGaussianDefense(PoissonGaussianDefense):
         return float(self.config.max_grad_norm)
 
     def release(self, grads: Grads, *, generator: torch.Generator) -> Grads:
-        return clipped_release(grads, self.config.max_grad_norm, self.sigma, self.plan.batch_size, self.name,
-                               generator)
+        released, self._clip_ratios = clipped_release(grads, self.config.max_grad_norm, self.sigma,
+                                                      self.plan.batch_size, self.name, generator)
+        return released
 
     def release_samples(self, grads: Grads, param: str, index: int, n: int, *,
                         generator: torch.Generator) -> np.ndarray:

@@ -77,6 +77,26 @@ def bank_utility(models: list, windows: WindowSet, test: np.ndarray, target: dic
     return out
 
 
+def clipping_measures(models: list[TrainedModel]) -> list[Measure]:
+    """How much per-row clipping shortened the bank's training steps (targets.train.clip_summary per
+    epoch): per model the fraction of all rows clipped over the run and the median norm / C in the
+    first and last epoch, then their mean and sd over the bank. Nothing for a defense that clips no
+    rows (no model's history has the keys)."""
+    if not models or any("clipped_frac" not in m.history[0] for m in models):
+        return []
+    rows = np.array([[e["clip_rows"] for e in m.history] for m in models])  # (K, epochs)
+    frac = np.array([[e["clipped_frac"] for e in m.history] for m in models])  # (K, epochs)
+    per_model = {"clipped_frac": np.nansum(rows * frac, axis=1) / rows.sum(axis=1),  # (K,)
+                 "ratio_first": np.array([m.history[0]["clip_ratio_median"] for m in models]),
+                 "ratio_last": np.array([m.history[-1]["clip_ratio_median"] for m in models])}
+    out = [Measure(schema.CLIPPING, "n_models", float(len(models))),
+           Measure(schema.CLIPPING, "rows", float(rows.sum(axis=1).mean()))]
+    for key, vals in per_model.items():
+        out += [Measure(schema.CLIPPING, key, float(vals.mean())),
+                Measure(schema.CLIPPING, f"{key}_sd", float(vals.std(ddof=1)) if len(vals) > 1 else float("nan"))]
+    return out
+
+
 def claim_measures(defense: Defense) -> list[Measure]:
     """The defense's claim as data: its guarantee's fields and its per-step epsilon."""
     g = defense.guarantee()
@@ -131,6 +151,7 @@ def run_defense(cfg: AuditConfig, name: str, eps: float | None, seed: int, windo
            for m in METRICS]
     out += [Measure(schema.UTILITY_NAIVE, m, utility["naive"][m]) for m in METRICS]
     out += bank_utility(models, windows, splits.test, utility["model"])
+    out += clipping_measures(models)
     out += claim_measures(target.defense)
     arrays: dict[str, Any] = {schema.ARRAY_TRAJECTORY: utility["example"]}
     phases["utility"] = time.perf_counter() - start - sum(phases.values())

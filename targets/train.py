@@ -88,7 +88,7 @@ class TrainedModel:
     model: ConvXformer
     defense: Defense
     plan: TrainingPlan
-    history: list[dict[str, float]]  # one entry per epoch: train_loss, val_loss, lr
+    history: list[dict[str, float]]  # one entry per epoch: train_loss, val_loss, lr (+ clip_summary's keys)
     early_state: dict[str, torch.Tensor]  # model weights after `early_checkpoint_epoch`
     early_defense_state: dict
     from_cache: bool
@@ -139,6 +139,19 @@ def train_step(model: ConvXformer, defense: Defense, opt: torch.optim.Optimizer,
         p.grad = released[name].to(p.dtype)
     opt.step()
     return loss
+
+
+def clip_summary(rows: list[torch.Tensor]) -> dict[str, float]:
+    """One epoch's clipping, from each step's `Defense.clip_ratios` (norm / C per row): how many rows
+    it saw, the fraction above 1 (scaled down) and the median ratio; {} when the defense clips no
+    rows. A median of 20 means the typical example's gradient entered the sum 20 times shorter."""
+    if not rows:
+        return {}
+    r = torch.cat(rows).numpy()  # steps x (B,) -> (rows,)
+    if not len(r):
+        return {"clip_rows": 0.0, "clipped_frac": float("nan"), "clip_ratio_median": float("nan")}
+    return {"clip_rows": float(len(r)), "clipped_frac": float(np.mean(r > 1.0)),
+            "clip_ratio_median": float(np.median(r))}
 
 
 def _on_cpu(state: dict) -> dict:
@@ -232,6 +245,7 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
         model.train()
         perm = torch.randperm(total_n, generator=gen).numpy()
         total, count = 0.0, 0
+        clip_rows: list[torch.Tensor] = []
         for step in range(steps_per_epoch):
             groups = None
             if sampling is not None:  # Poisson over units, then at most m windows of each
@@ -256,12 +270,14 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
                     f"training loss became {float(loss)} at epoch {epoch + 1}, step {step + 1} "
                     f"({label}, defense {defense.name}); lower train.lr or check the data",
                     label, epoch + 1, step + 1, float(loss))
+            if (ratios := defense.clip_ratios()) is not None:  # the real rows; a probe's come last
+                clip_rows.append(ratios[:len(ratios) - (len(extra) if n_extra else 0)].detach().float().cpu())
             total += float(loss) * len(picked)
             count += len(picked)
         val = mean_loss(model, windows, val_idx, batch=train_cfg.eval_batch) if len(val_idx) else total / max(count, 1)
         sched.step(val)
         history.append({"epoch": epoch + 1, "train_loss": total / max(count, 1), "val_loss": val,
-                        "lr": opt.param_groups[0]["lr"]})
+                        "lr": opt.param_groups[0]["lr"], **clip_summary(clip_rows)})
         bar.set_postfix(train=f"{total / max(count, 1):.3f}", val=f"{val:.3f}")
         log.info("%s epoch %d: train %.4f val %.4f", label, epoch + 1, total / max(count, 1), val)
         if epoch + 1 == train_cfg.early_checkpoint_epoch:

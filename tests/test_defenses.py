@@ -2,6 +2,7 @@
 post-processing property and its reduction to DP-SGD. Small synthetic parameter dicts only."""
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 
@@ -14,6 +15,7 @@ from defenses import DEFENSES, TrainingPlan
 from defenses.accounting import gaussian_step_epsilon, noise_multiplier
 from defenses.adaclip import AdaClip, AdaClipConfig
 from defenses.dpsgd import DpSgd, DpSgdConfig
+from defenses.gaussian import ClippedGaussianDefense
 
 PLAN = TrainingPlan(dataset_size=2000, batch_size=40, steps=200, eps=1.0, delta=1e-5)
 SHAPES = {"conv.weight": (8, 3, 5), "conv.bias": (8,), "lin.weight": (4, 40), "lin.bias": (4,), "gain": ()}
@@ -108,6 +110,39 @@ def test_unknown_config_key_fails(name: str) -> None:
 
 
 # -- DP-SGD ------------------------------------------------------------------------------------
+def _slow_clip_ratios(before, grads: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Each row's norm in the space the defense clips in, over C, one row at a time in float64,
+    from the defense's state before the release."""
+    def row(i: int) -> dict[str, torch.Tensor]:
+        if isinstance(before, AdaClip):  # clips (g - m) / b
+            return {k: (g[i].double() - before.mean[k].double()) / before.scale[k].double() for k, g in grads.items()}
+        assert isinstance(before, ClippedGaussianDefense), "a new row-clipping defense needs its reference here"
+        return {k: g[i].double() for k, g in grads.items()}
+    batch = next(iter(grads.values())).shape[0]
+    return torch.tensor([math.sqrt(sum(float(t.pow(2).sum()) for t in row(i).values())) / before.clip_norm()
+                         for i in range(batch)], dtype=torch.float64)
+
+
+@pytest.mark.parametrize("name", sorted(DEFENSES))
+def test_clip_ratios_are_each_rows_norm_over_its_bound(name: str) -> None:
+    d = build(name)
+    assert d.clip_ratios() is None  # nothing released yet
+    per_sample = DEFENSES[name].per_sample
+    for s in range(2):  # a running state (AdaCliP's estimates) away from its initial values
+        d.release(make_grads(per_sample, batch=5, seed=40 + s), generator=gen(50 + s))
+    grads = make_grads(per_sample, batch=6, seed=3)
+    if per_sample:  # row norms from about 0.02 to 2000 against C = 1: some rows clipped, some not
+        grads = {k: g * torch.logspace(-3, 2, 6).view(-1, *([1] * (g.dim() - 1))) for k, g in grads.items()}
+    before = copy.deepcopy(d)
+    d.release(grads, generator=gen(9))
+    got = d.clip_ratios()
+    if not per_sample:  # a mean-gradient defense has no rows to report
+        assert got is None
+        return
+    torch.testing.assert_close(got.double(), _slow_clip_ratios(before, grads), rtol=1e-5, atol=1e-7)
+    assert (got > 1).any() and (got < 1).any()
+
+
 def test_dpsgd_one_example_moves_the_sum_by_at_most_c() -> None:
     clip = 0.7
     d = DpSgd(DpSgdConfig(max_grad_norm=clip), PLAN)

@@ -192,6 +192,6 @@ def test_rmia_tuned_a_is_the_grid_argmax_on_a_reference_model() -> None:
     plain = Signals(loss=np.where(refs.valid, refs.loss, 0.0), keep=refs.keep, valid=refs.valid)
     aucs = [auc(Rmia(RmiaConfig(tune_a=False, a=a)).score(plain, 0, seed=0)[cols], refs.keep[0][cols])
             for a in cfg.a_grid]
-    # scoring `plain` balances with this stream, which tune_a then uses for reference 0 playing target
+    # scoring `plain` balances with this stream, which tune_a then uses while model 0 of refs plays target
     assert Rmia(cfg).tune_a(refs, balance_rng(0, refs.n_models, 0)) == cfg.a_grid[int(np.argmax(aucs))]
     assert max(aucs) - min(aucs) > 1e-4  # the grid matters on this data, so the test can fail

@@ -92,8 +92,8 @@ def test_family_results_use_schema_components() -> None:
     assert schema.mia_component("lira", "pooled", "recording") == "mia.lira.pooled.recording"
     assert schema.gia_component("invertgrad", "final") == "gia.invertgrad.final"
     assert schema.gia_component("adaptive", "early", 4) == "gia.adaptive.early.b4"
-    assert all(src[0] in fixed | {schema.UTILITY, schema.UTILITY_NAIVE, schema.UTILITY_BANK, schema.GUARANTEE,
-                                  schema.RUN}
+    assert all(src[0] in fixed | {schema.UTILITY, schema.UTILITY_NAIVE, schema.UTILITY_BANK, schema.CLIPPING,
+                                  schema.GUARANTEE, schema.RUN}
                for src in schema.SOURCES.values())
     assert set(schema.GATED) <= set(schema.COLUMNS) and set(schema.VERDICT_COLUMNS) <= set(schema.COLUMNS)
     # every list of column names the reports use names real columns (a renamed column would drop silently)

@@ -292,7 +292,8 @@ def test_the_status_line_gives_each_bound_its_ceiling_and_each_rate_its_n() -> N
     assert "eps_lb_onerun 0 ± 0 (ceiling 4.405), verdict_onerun inconclusive" in line
     assert "mia_auc 0.54 ± 0.01414 [0.48, 0.6] (n = 324 non-member scores)" in line
     # a rate whose sample size the rows lack is shown without one, never with a made-up n
-    assert "gia_success 0.0 ± 0.0 %, " in line and "(n = " not in line.split("gia_success")[1]
+    assert "gia_success 0.0 ± 0.0 %, " in line and "(n = " not in line.split("gia_success")[1].split(", ")[0]
+    assert "clipped_frac 99.0 ± 1.4 % (n = 96224 rows per model)" in line  # a count of every row
     # counts are whole numbers however large (a `paper`-sized MIA pools over 10^5 scores)
     big = _context({"mia_auc": 0.5, "mia_nonmembers": 136080.0}, "mia_auc")
     assert big == " (n = 136080 non-member scores)"
