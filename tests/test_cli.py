@@ -13,7 +13,7 @@ from light import LIGHT_GIA
 
 import run_audit
 from attacks.audit.bounds import VERDICTS
-from core.schema import COLUMNS, SOURCES
+from core.schema import CLIPPING, COLUMNS, SOURCES
 from defenses import DEFENSES, TrainingPlan
 
 PLAN = TrainingPlan(dataset_size=100, batch_size=10, steps=10, eps=1.0, delta=1e-5)
@@ -97,8 +97,10 @@ def test_smoke_run_writes_config_first_and_every_table(tmp_path: Path, capsys, n
     assert all(set(json.loads(x)) >= {"defense", "metric", "value", "component"} for x in lines)
     numbers = {(r["component"], r["metric"]): r["value"] for r in map(json.loads, lines)}
     # every column's (component, metric) is produced under the schema's spelling (a producer that drifted
-    # from core/schema.py would leave its column empty); only `diverged` is absent from a run that trained
-    assert {col for col, src in SOURCES.items() if src not in numbers} == {"diverged"}
+    # from core/schema.py would leave its column empty); only `diverged` is absent from a run that trained,
+    # and the clipping columns from a defense that clips nothing (tests/test_clipping.py has them filled)
+    clipping = {col for col, src in SOURCES.items() if src[0] == CLIPPING}
+    assert clipping and {col for col, src in SOURCES.items() if src not in numbers} == {"diverged"} | clipping
     phases = {m: v for (c, m), v in numbers.items() if c == "run" and m.startswith("time_")}
     assert set(phases) == {f"time_{p}_s" for p in ("bank", "utility", "mia", "gia", "tra", "audit",
                                                    "target_training")}

@@ -42,6 +42,8 @@ def test_clipping_measures_weight_each_epoch_by_its_rows_and_summarize_the_bank(
                   {"clip_rows": 200.0, "clipped_frac": 0.75, "clip_ratio_median": 2.0}])
     got = {m.metric: m.value for m in clipping_measures([a, b])}
     assert {m.component for m in clipping_measures([a, b])} == {schema.CLIPPING}
+    # every clipping column of the table finds its number under the schema's spelling
+    assert {metric for comp, metric in schema.SOURCES.values() if comp == schema.CLIPPING} <= set(got)
     # model a: (100 + 150) / 400 = 0.625 of its rows clipped; model b: (50 + 150) / 400 = 0.5
     assert got["clipped_frac"] == pytest.approx(0.5625) and got["clipped_frac_sd"] == pytest.approx(0.0884, abs=1e-4)
     assert got["ratio_first"] == pytest.approx(22.0) and got["ratio_last"] == pytest.approx(6.0)
