@@ -20,9 +20,12 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from tqdm import tqdm
+
 from core.backends import BACKENDS, STATUS_LOGGER
 from core.cache import Cache
 from core.errors import ConfigError, InputError, TrainingDiverged
+from core.progress import PROGRESS_LOGGER, Tick
 from core.tuning import tune_process
 from defenses import BUILTIN, DEFENSES
 from pipeline.config import ATTACK_FAMILIES, AuditConfig
@@ -145,6 +148,51 @@ def show_status(on: bool) -> None:
     status.propagate = False  # not twice with --verbose
 
 
+class _Bars(logging.Handler):
+    """Draws each phase's ticks (core/progress.py) as one tqdm bar on stderr, removed when the phase ends."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.bars: dict[tuple[int, int], tqdm] = {}
+
+    def emit(self, record: logging.LogRecord) -> None:
+        tick = getattr(record, "tick", None)
+        if not isinstance(tick, Tick):
+            return
+        key = (record.process or 0, tick.phase)  # phase ids are per process
+        bar = self.bars.get(key)
+        if bar is None:
+            if tick.ended:
+                return
+            bar = self.bars[key] = tqdm(total=tick.total, desc=tick.desc, leave=False, file=sys.stderr)
+        bar.n = tick.done
+        if tick.note:
+            bar.set_postfix_str(tick.note, refresh=False)
+        bar.refresh()
+        if tick.ended:
+            bar.close()
+            del self.bars[key]
+
+    def close(self) -> None:
+        for bar in self.bars.values():
+            bar.close()
+        self.bars.clear()
+        super().close()
+
+
+def show_progress(on: bool) -> None:
+    """Progress bars on stderr (a terminal, not --quiet); otherwise the ticks are plain INFO records,
+    shown with --verbose only."""
+    progress = logging.getLogger(PROGRESS_LOGGER)
+    for handler in [h for h in progress.handlers if isinstance(h, _Bars)]:
+        progress.removeHandler(handler)
+        handler.close()
+    progress.setLevel(logging.INFO if on else logging.NOTSET)
+    progress.propagate = not on  # a bar, not also a log line
+    if on:
+        progress.addHandler(_Bars())
+
+
 def _terminate(signum: int, frame: object) -> None:
     raise KeyboardInterrupt  # SIGTERM unwinds like Ctrl-C: worker pools are shut down, caches stay valid
 
@@ -171,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     show_status(not args.quiet)
     tune_process()  # numpy BLAS on one thread, malloc keeps its pages (core/tuning.py)
-    progress = not args.quiet and sys.stderr.isatty()
+    show_progress(not args.quiet and sys.stderr.isatty())
     try:
         if args.report_only is not None:
             if len(args.report_only) > 1 and args.out is None:
@@ -197,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
     start_run_dir(cfg, out)
     try:
         on_job = None if args.quiet else (lambda job_rows: print(status_line(job_rows), flush=True))
-        rows, arrays = run_all(cfg, windows, cache=Cache(args.cache), progress=progress, on_job=on_job)
+        rows, arrays = run_all(cfg, windows, cache=Cache(args.cache), on_job=on_job)
     except (InputError, TrainingDiverged) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -103,13 +103,13 @@ def model_seed(seed: int, i: int) -> int:
 
 
 def _train_one(recipe: Recipe, windows: WindowSet, splits: Splits, val_idx: np.ndarray, i: int,
-               cache: Cache, progress: bool, cached_only: bool = False) -> TrainedModel | None:
+               cache: Cache, cached_only: bool = False) -> TrainedModel | None:
     train_idx = windows.windows_of(splits.members(i))
     return train_model(model_cfg=recipe.model_cfg, train_cfg=recipe.train_cfg, windows=windows,
                        train_idx=train_idx, val_idx=val_idx, defense_factory=recipe.build_defense,
                        eps=recipe.eps, delta=recipe.delta, seed=model_seed(recipe.seed, i), cache=cache,
-                       label="target" if i == 0 else f"shadow {i}", progress=progress,
-                       cached_only=cached_only, device=recipe.device)
+                       label="target" if i == 0 else f"shadow {i}", cached_only=cached_only,
+                       device=recipe.device)
 
 
 def initial_target(recipe: Recipe, windows: WindowSet, splits: Splits) -> TrainedModel:
@@ -126,7 +126,7 @@ def _train_task(context: tuple, i: int) -> TrainingDiverged | None:
     recipe, windows, splits, val_idx, root = context
     load_plugins(list(recipe.plugins))  # a fresh worker starts with the built-in defenses only
     try:
-        _train_one(recipe, windows, splits, val_idx, i, Cache(root), False)
+        _train_one(recipe, windows, splits, val_idx, i, Cache(root))
     except TrainingDiverged as exc:
         return exc
     return None
@@ -143,8 +143,7 @@ def bank_diverged(failed: list[TrainingDiverged], k: int) -> TrainingDiverged:
 
 
 def train_bank(recipe: Recipe, windows: WindowSet, splits: Splits, val_idx: np.ndarray, *,
-               cfg: BankConfig, cache: Cache, progress: bool = False,
-               backend: Backend = LOCAL) -> list[TrainedModel]:
+               cfg: BankConfig, cache: Cache, backend: Backend = LOCAL) -> list[TrainedModel]:
     """Train (or load) models 0..K-1; model i trains on the windows of `splits.members(i)`.
 
     Missing models train as backend tasks (local: `cfg.workers` processes, one thread each; Ray:
@@ -154,17 +153,17 @@ def train_bank(recipe: Recipe, windows: WindowSet, splits: Splits, val_idx: np.n
         raise ValueError(f"splits hold {k} models, BankConfig.n_models={cfg.n_models}")
     with tempfile.TemporaryDirectory(prefix="bank-") as tmp:
         work_cache = cache if cache.root is not None else Cache(tmp)
-        have = [_train_one(recipe, windows, splits, val_idx, i, work_cache, False, cached_only=True)
+        have = [_train_one(recipe, windows, splits, val_idx, i, work_cache, cached_only=True)
                 for i in range(k)]
         missing = [i for i in range(k) if have[i] is None]
         if missing:  # on one thread each, in this process only if it runs on one (runs_inline)
             done = backend.map(_train_task, (recipe, windows, splits, val_idx, str(work_cache.root)), missing,
-                               workers=cfg.workers, desc=f"models [{recipe.defense}]", progress=progress)
+                               workers=cfg.workers, desc=f"models [{recipe.defense}]")
             failed = [e for e in done if e is not None]  # in model order
             if failed:
                 raise bank_diverged(failed, k)
         # Loading what the tasks cached: the same function, the same keys.
-        models = [have[i] or _train_one(recipe, windows, splits, val_idx, i, work_cache, progress)
+        models = [have[i] or _train_one(recipe, windows, splits, val_idx, i, work_cache)
                   for i in range(k)]
     # `from_cache` says whether the model existed before this call, not how the parent got it
     return [dataclasses.replace(m, from_cache=have[i] is not None) for i, m in enumerate(models)]
@@ -233,7 +232,6 @@ class Bank:
     val_idx: np.ndarray  # validation windows the models were trained with
     models: list[TrainedModel]  # model 0 is the target
     cache: Cache
-    progress: bool = False
     backend: Backend = LOCAL  # where the attack families send their independent jobs
 
     @property

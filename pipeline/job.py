@@ -50,14 +50,14 @@ def job_splits(cfg: AuditConfig, windows: WindowSet, seed: int) -> Splits:
 
 
 def run_job(cfg: AuditConfig, name: str, eps: float | None, seed: int, windows: WindowSet, *,
-            cache: Cache, progress: bool, backend: Backend = LOCAL) -> tuple[list[Row], dict[str, Any]]:
+            cache: Cache, backend: Backend = LOCAL) -> tuple[list[Row], dict[str, Any]]:
     """One row's rows and plot arrays, from the cache when this exact job has finished before."""
     key = job_key(cfg, name, eps, seed)
     done = cache.load_state("job", key)
     if done is not None:
         rows, arrays = [Row(**r) for r in done["rows"]], unpack(done["arrays"])
     else:
-        rows, arrays = run_defense(cfg, name, eps, seed, windows, cache=cache, progress=progress, backend=backend)
+        rows, arrays = run_defense(cfg, name, eps, seed, windows, cache=cache, backend=backend)
         cache.save_state("job", key, {"rows": [r.to_dict() for r in rows], "arrays": pack(arrays)})
     flag = Measure(*schema.JOB_FROM_CACHE, float(done is not None))
     return rows + [flag.row(defense=name, eps_target=eps, seed=seed)], arrays
@@ -118,7 +118,7 @@ def plan_measures(cfg: AuditConfig, target: TrainedModel, train_idx: np.ndarray,
 
 
 def run_defense(cfg: AuditConfig, name: str, eps: float | None, seed: int, windows: WindowSet, *,
-                cache: Cache, progress: bool, backend: Backend = LOCAL) -> tuple[list[Row], dict[str, Any]]:
+                cache: Cache, backend: Backend = LOCAL) -> tuple[list[Row], dict[str, Any]]:
     """Train the bank under one (defense, eps) with run seed `seed`, measure utility, run the attacks.
 
     Returns the result rows and the arrays the plots need (ROC curves, sample trajectories). A
@@ -133,8 +133,7 @@ def run_defense(cfg: AuditConfig, name: str, eps: float | None, seed: int, windo
     label = f"{name} eps={eps} seed {seed}" if eps is not None else f"{name} seed {seed}"
     status.info("[%s] bank: %d models", label, cfg.bank.n_models)
     try:
-        models = train_bank(recipe, windows, splits, val_idx, cfg=cfg.bank, cache=cache, progress=progress,
-                            backend=backend)
+        models = train_bank(recipe, windows, splits, val_idx, cfg=cfg.bank, cache=cache, backend=backend)
     except TrainingDiverged as exc:
         status.info("[%s] training diverged: %s", label, exc.where)
         out = diverged_bank(cfg, recipe, windows, splits, exc, label)
@@ -143,7 +142,7 @@ def run_defense(cfg: AuditConfig, name: str, eps: float | None, seed: int, windo
     phases = {"bank": time.perf_counter() - start}  # phase -> wall seconds of this row (the breakdown)
     status.info("[%s] bank done in %.0f s (%d from cache)", label, phases["bank"], sum(m.from_cache for m in models))
     bank = Bank(recipe=recipe, windows=windows, splits=splits, val_idx=val_idx, models=models, cache=cache,
-                progress=progress, backend=backend)
+                backend=backend)
     target, train_idx = bank.target, bank.train_idx
     utility = evaluate_utility(target.model, windows, splits.test,
                                train_speed=mean_speed(windows.target[train_idx]))

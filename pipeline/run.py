@@ -71,10 +71,10 @@ def _job_task(context: tuple, job: tuple[str, float | None, int]) -> tuple[list[
     cfg, windows, root, backend = context
     load_plugins(list(cfg.run.plugins))  # a fresh worker knows the built-in defenses only
     name, eps, seed = job
-    return run_job(cfg, name, eps, seed, windows, cache=Cache(root), progress=False, backend=backend)
+    return run_job(cfg, name, eps, seed, windows, cache=Cache(root), backend=backend)
 
 
-def run_all(cfg: AuditConfig, windows: WindowSet, *, cache: Cache, progress: bool,
+def run_all(cfg: AuditConfig, windows: WindowSet, *, cache: Cache,
             on_job: Callable[[list[Row]], None] | None = None) -> tuple[list[Row], Arrays]:
     """Every job for every seed, on the config's backend; the plots keep the first seed's arrays.
     `on_job` sees each job's rows as soon as the job is done (the CLI prints a status line); the
@@ -90,7 +90,7 @@ def run_all(cfg: AuditConfig, windows: WindowSet, *, cache: Cache, progress: boo
             done = backend.imap_unordered(_job_task, (cfg, windows, str(cache.root), backend), todo, workers=1,
                                           threads=threads, job=True)
         else:
-            done = ((i, run_job(cfg, n, e, s, windows, cache=cache, progress=progress, backend=backend))
+            done = ((i, run_job(cfg, n, e, s, windows, cache=cache, backend=backend))
                     for i, (n, e, s) in enumerate(todo))
         for i, result in done:
             results[i] = result

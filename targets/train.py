@@ -20,12 +20,12 @@ from typing import Protocol
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from core.cache import Cache, content_key
 from core.config import Config, require
 from core.device import device_kind
 from core.errors import TrainingDiverged
+from core.progress import Progress
 from core.seeds import torch_gen
 from defenses import plugin_digest
 from defenses.base import Defense, TrainingPlan
@@ -194,7 +194,7 @@ def initial_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wi
 def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: WindowSet,
                 train_idx: np.ndarray, val_idx: np.ndarray, defense_factory: DefenseFactory,
                 eps: float | None, delta: float, seed: int, cache: Cache, label: str = "model",
-                progress: bool = False, cached_only: bool = False,
+                cached_only: bool = False,
                 probe: StepProbe | None = None, device: str = "cpu") -> TrainedModel | None:
     """Train one ConvXformer on windows `train_idx` under the defense built by `defense_factory`.
 
@@ -239,50 +239,50 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
     early_defense: dict = {}
     n, steps_per_epoch = len(train_idx), plan.steps // train_cfg.epochs
     total_n = n + n_extra  # the extra examples take the ids n .. n + n_extra - 1
-    bar = tqdm(range(train_cfg.epochs), desc=f"train {label} [{defense.name}]", disable=not progress,
-               leave=False)
-    for epoch in bar:
-        model.train()
-        perm = torch.randperm(total_n, generator=gen).numpy()
-        total, count = 0.0, 0
-        clip_rows: list[torch.Tensor] = []
-        for step in range(steps_per_epoch):
-            groups = None
-            if sampling is not None:  # Poisson over units, then at most m windows of each
-                chosen = np.flatnonzero((torch.rand(plan.dataset_size, generator=gen) < plan.sample_rate).numpy())
-                pos, groups = draw_unit_windows(members, chosen[chosen < n_real_units], sampling.windows_per_unit,
-                                                gen)
-                picked, extra = train_idx[pos], chosen[chosen >= n_real_units] - n_real_units
-            else:
-                if defense.sampler == "poisson":
-                    chosen = np.flatnonzero((torch.rand(total_n, generator=gen) < plan.sample_rate).numpy())
+    with Progress(f"train {label} [{defense.name}]", train_cfg.epochs) as progress:  # the CLI draws it
+        for epoch in range(train_cfg.epochs):
+            model.train()
+            perm = torch.randperm(total_n, generator=gen).numpy()
+            total, count = 0.0, 0
+            clip_rows: list[torch.Tensor] = []
+            for step in range(steps_per_epoch):
+                groups = None
+                if sampling is not None:  # Poisson over units, then at most m windows of each
+                    chosen = np.flatnonzero((torch.rand(plan.dataset_size, generator=gen) < plan.sample_rate).numpy())
+                    pos, groups = draw_unit_windows(members, chosen[chosen < n_real_units], sampling.windows_per_unit,
+                                                    gen)
+                    picked, extra = train_idx[pos], chosen[chosen >= n_real_units] - n_real_units
                 else:
-                    chosen = perm[step * plan.batch_size:(step + 1) * plan.batch_size]
-                picked, extra = train_idx[chosen[chosen < n]], chosen[chosen >= n] - n
-            x, y = windows.batch(picked)
-            x, y = augment(x, y, train_cfg.augment, generator=gen)
-            drop_u = torch.rand(len(picked), model.n_drop, generator=gen)
-            x, y, drop_u = x.to(device), y.to(device), drop_u.to(device)
-            loss = train_step(model, defense, opt, x, y, drop_u, generator=noise_gen, probe=probe,
-                              picked_extra=extra if n_extra else None, groups=groups)
-            if not torch.isfinite(loss):
-                raise TrainingDiverged(
-                    f"training loss became {float(loss)} at epoch {epoch + 1}, step {step + 1} "
-                    f"({label}, defense {defense.name}); lower train.lr or check the data",
-                    label, epoch + 1, step + 1, float(loss))
-            if (ratios := defense.clip_ratios()) is not None:  # the real rows; a probe's come last
-                clip_rows.append(ratios[:len(ratios) - (len(extra) if n_extra else 0)].detach().float().cpu())
-            total += float(loss) * len(picked)
-            count += len(picked)
-        val = mean_loss(model, windows, val_idx, batch=train_cfg.eval_batch) if len(val_idx) else total / max(count, 1)
-        sched.step(val)
-        history.append({"epoch": epoch + 1, "train_loss": total / max(count, 1), "val_loss": val,
-                        "lr": opt.param_groups[0]["lr"], **clip_summary(clip_rows)})
-        bar.set_postfix(train=f"{total / max(count, 1):.3f}", val=f"{val:.3f}")
-        log.info("%s epoch %d: train %.4f val %.4f", label, epoch + 1, total / max(count, 1), val)
-        if epoch + 1 == train_cfg.early_checkpoint_epoch:
-            early = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
-            early_defense = _on_cpu(defense.state_dict())
+                    if defense.sampler == "poisson":
+                        chosen = np.flatnonzero((torch.rand(total_n, generator=gen) < plan.sample_rate).numpy())
+                    else:
+                        chosen = perm[step * plan.batch_size:(step + 1) * plan.batch_size]
+                    picked, extra = train_idx[chosen[chosen < n]], chosen[chosen >= n] - n
+                x, y = windows.batch(picked)
+                x, y = augment(x, y, train_cfg.augment, generator=gen)
+                drop_u = torch.rand(len(picked), model.n_drop, generator=gen)
+                x, y, drop_u = x.to(device), y.to(device), drop_u.to(device)
+                loss = train_step(model, defense, opt, x, y, drop_u, generator=noise_gen, probe=probe,
+                                  picked_extra=extra if n_extra else None, groups=groups)
+                if not torch.isfinite(loss):
+                    raise TrainingDiverged(
+                        f"training loss became {float(loss)} at epoch {epoch + 1}, step {step + 1} "
+                        f"({label}, defense {defense.name}); lower train.lr or check the data",
+                        label, epoch + 1, step + 1, float(loss))
+                if (ratios := defense.clip_ratios()) is not None:  # the real rows; a probe's come last
+                    clip_rows.append(ratios[:len(ratios) - (len(extra) if n_extra else 0)].detach().float().cpu())
+                total += float(loss) * len(picked)
+                count += len(picked)
+            train_loss = total / max(count, 1)
+            val = mean_loss(model, windows, val_idx, batch=train_cfg.eval_batch) if len(val_idx) else train_loss
+            sched.step(val)
+            history.append({"epoch": epoch + 1, "train_loss": train_loss, "val_loss": val,
+                            "lr": opt.param_groups[0]["lr"], **clip_summary(clip_rows)})
+            progress.advance(note=f"train {train_loss:.3f} val {val:.3f}")
+            log.info("%s epoch %d: train %.4f val %.4f", label, epoch + 1, train_loss, val)
+            if epoch + 1 == train_cfg.early_checkpoint_epoch:
+                early = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+                early_defense = _on_cpu(defense.state_dict())
     train_s = time.perf_counter() - started
     defense.load_state_dict(_on_cpu(defense.state_dict()))  # as a cached model's: attacks read it on the CPU
     cache.save_state("model", key, {"model": {k: v.cpu() for k, v in model.state_dict().items()},

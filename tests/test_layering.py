@@ -118,3 +118,30 @@ def test_a_plugin_imports_no_peer_plugin(package: str) -> None:
         peers = {f"{package}.{k.replace('-', '_')}" for k in keys if k != key}
         bad = {m for m in imported_modules(f) if any(m == p or m.startswith(p + ".") for p in peers)}
         assert not bad, f"{f.relative_to(ROOT)} imports peer plug-in(s) {sorted(bad)}"
+
+
+def drawing_calls(path: Path) -> list[str]:
+    """What in a file writes to the terminal itself: a progress-bar import, print(), sys.stdout/stderr."""
+    tree = ast.parse(path.read_text(), filename=str(path))
+    found = sorted(m for m in imported_modules(path) if m.split(".")[0] == "tqdm")
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "print":
+            found.append(f"print() at line {node.lineno}")
+        elif isinstance(node, ast.Attribute) and node.attr in ("stdout", "stderr") and \
+                isinstance(node.value, ast.Name) and node.value.id == "sys":
+            found.append(f"sys.{node.attr} at line {node.lineno}")
+    return found
+
+
+@pytest.mark.parametrize("package", sorted(ALLOWED))
+def test_only_the_cli_draws_on_the_terminal(package: str) -> None:
+    """Library code returns numbers and logs; progress goes out as log records (core/progress.py)."""
+    for f in sorted((ROOT / package).rglob("*.py")):
+        assert not drawing_calls(f), f"{f.relative_to(ROOT)}: {drawing_calls(f)}; only run_audit.py draws"
+
+
+def test_the_drawing_check_catches_each_kind(tmp_path: Path) -> None:
+    f = tmp_path / "m.py"
+    f.write_text("import sys\nfrom tqdm.auto import tqdm\nprint(1)\nsys.stderr.write('x')\nlog.info('fine')\n")
+    assert drawing_calls(f) == ["tqdm.auto", "tqdm.auto.tqdm", "print() at line 3", "sys.stderr at line 4"]
+    assert drawing_calls(ROOT / "run_audit.py")  # the CLI does draw, so the check can see it

@@ -56,7 +56,7 @@ def random_velocities(m: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def black_box_one_run(recipe: Recipe, windows: WindowSet, train_idx: np.ndarray, val_idx: np.ndarray,
-                      heldout_idx: np.ndarray, *, m: int, cache: Cache, progress: bool = False) -> BlackBoxOutcome:
+                      heldout_idx: np.ndarray, *, m: int, cache: Cache) -> BlackBoxOutcome:
     """Train one model with at most m randomly included canaries drawn from `heldout_idx`; score them."""
     m = min(m, len(heldout_idx))
     rng = np_rng(recipe.seed, "audit", "onerun")
@@ -69,7 +69,7 @@ def black_box_one_run(recipe: Recipe, windows: WindowSet, train_idx: np.ndarray,
         model_cfg=recipe.model_cfg, train_cfg=recipe.train_cfg, windows=aug,
         train_idx=np.concatenate([train_idx, canary_idx[included]]), val_idx=val_idx,
         defense_factory=recipe.build_defense, eps=recipe.eps, delta=recipe.delta,
-        seed=model_seed(derive(recipe.seed, "audit"), 0), cache=cache, label="audit", progress=progress,
+        seed=model_seed(derive(recipe.seed, "audit"), 0), cache=cache, label="audit",
         device=recipe.device)
     pred = torch.from_numpy(predict(trained.model, aug, canary_idx))
     loss = per_example_loss(pred, torch.from_numpy(aug.target[canary_idx])).numpy()  # (m,)

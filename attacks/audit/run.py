@@ -114,11 +114,10 @@ def gradient_pool(target: TrainedModel, windows: WindowSet, train_idx: np.ndarra
 
 
 def one_run_audit(recipe: Recipe, windows: WindowSet, train_idx: np.ndarray, val_idx: np.ndarray,
-                  heldout_idx: np.ndarray, cfg: AuditRunConfig, *, cache: Cache,
-                  progress: bool = False) -> dict[str, float | str | None]:
+                  heldout_idx: np.ndarray, cfg: AuditRunConfig, *, cache: Cache) -> dict[str, float | str | None]:
     """Train one model with m randomly included input-space canaries and bound eps from their losses."""
     out = black_box_one_run(recipe, windows, train_idx, val_idx, heldout_idx, m=cfg.onerun_canaries,
-                            cache=cache, progress=progress)
+                            cache=cache)
     res = best_one_run_guesses(out.scores, out.included, delta=recipe.delta, beta=cfg.beta)
     return {**_summary(res, len(out.scores), out.included, out.claim, out.val_loss), "kind": "blackbox"}
 
@@ -133,12 +132,11 @@ def _summary(res, m: int, included: np.ndarray, proven: float | None, val_loss: 
 
 
 def white_box_audit(recipe: Recipe, windows: WindowSet, train_idx: np.ndarray, val_idx: np.ndarray,
-                    heldout_idx: np.ndarray, cfg: AuditRunConfig, *, cache: Cache,
-                    progress: bool = False) -> dict[str, float | str | None]:
+                    heldout_idx: np.ndarray, cfg: AuditRunConfig, *, cache: Cache) -> dict[str, float | str | None]:
     """Train one model with m Dirac gradient canaries and bound eps from their recorded releases."""
     m = cfg.onerun_canaries
     out = white_box_one_run(recipe, windows, train_idx, val_idx, m=m, norm=cfg.whitebox_norm,
-                            train_cfg=recipe.train_cfg, cache=cache, progress=progress)
+                            train_cfg=recipe.train_cfg, cache=cache)
     score, res = best_score_and_guesses({"signed": out.scores, "abs": np.abs(out.scores)}, out.included,
                                         delta=recipe.delta, beta=cfg.beta)
     return {**_summary(res, m, out.included, out.claim, out.val_loss), "canary_norm": out.norm,
@@ -165,7 +163,7 @@ def run_family(bank: Bank, cfg: AuditRunConfig) -> FamilyResult:
         began = time.perf_counter()
         heldout = bank.windows.windows_of(bank.splits.test)
         found = ONE_RUN[cfg.onerun](bank.recipe, bank.windows, bank.train_idx, bank.val_idx, heldout, cfg,
-                                    cache=bank.cache, progress=bank.progress)
+                                    cache=bank.cache)
         out += [Measure(schema.AUDIT_ONERUN, k, v) for k, v in found.items()]
         out.append(Measure(schema.AUDIT_ONERUN, "wall_s", time.perf_counter() - began, "s"))
     return FamilyResult(out)

@@ -121,8 +121,7 @@ class WhiteBoxOutcome:
 
 
 def white_box_one_run(recipe: Recipe, windows: WindowSet, train_idx: np.ndarray, val_idx: np.ndarray, *,
-                      m: int, norm: float | None, train_cfg: TrainConfig, cache: Cache,
-                      progress: bool = False) -> WhiteBoxOutcome:
+                      m: int, norm: float | None, train_cfg: TrainConfig, cache: Cache) -> WhiteBoxOutcome:
     """Train one model with m Dirac canaries (each included with probability 1/2) and score them."""
     rng = np_rng(recipe.seed, "audit", "whitebox")
     included = rng.random(m) < 0.5
@@ -141,7 +140,7 @@ def white_box_one_run(recipe: Recipe, windows: WindowSet, train_idx: np.ndarray,
     trained = train_model(model_cfg=recipe.model_cfg, train_cfg=train_cfg, windows=windows, train_idx=train_idx,
                           val_idx=val_idx, defense_factory=recipe.build_defense, eps=recipe.eps,
                           delta=recipe.delta, seed=seed, cache=Cache(None), label="audit (white box)",
-                          progress=progress, probe=probe, device=recipe.device)
+                          probe=probe, device=recipe.device)
     g = trained.defense.guarantee()
     claim = g.audited_epsilon
     out = WhiteBoxOutcome(probe.scores.copy(), included, float(trained.history[-1]["val_loss"]),

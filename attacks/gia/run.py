@@ -190,12 +190,11 @@ def _solve(plugins: tuple[str, ...], job: tuple) -> tuple[np.ndarray, np.ndarray
     return (np.stack([r.x_hat.detach().numpy() for r in recs]), np.stack([r.y_hat.detach().numpy() for r in recs]))
 
 
-def _run_jobs(jobs: list[tuple], workers: int, progress: bool, plugins: tuple[str, ...] = (),
+def _run_jobs(jobs: list[tuple], workers: int, plugins: tuple[str, ...] = (),
               backend: Backend = LOCAL) -> list[tuple[np.ndarray, np.ndarray]]:
     """Every job's result in job order; the biggest jobs go first so that the pool ends together."""
     order = sorted(range(len(jobs)), key=lambda i: -len(jobs[i][2][1]) * jobs[i][2][0]["batch_size"])
-    done = backend.map(_solve, plugins, [jobs[i] for i in order], workers=workers, desc="gia jobs",
-                       progress=progress)
+    done = backend.map(_solve, plugins, [jobs[i] for i in order], workers=workers, desc="gia jobs")
     out: list[Any] = [None] * len(jobs)
     for i, res in zip(order, done, strict=True):
         out[i] = res
@@ -203,7 +202,7 @@ def _run_jobs(jobs: list[tuple], workers: int, progress: bool, plugins: tuple[st
 
 
 def run_gia(target: TrainedModel, recipe: Recipe, windows: WindowSet, train_idx: np.ndarray,
-            cfg: GiaRunConfig, *, progress: bool = False, backend: Backend = LOCAL) -> GiaResult:
+            cfg: GiaRunConfig, *, backend: Backend = LOCAL) -> GiaResult:
     rng = np_rng(recipe.seed, "gia", "windows")
     head = cfg.headline_for(recipe.defense)
     names = cfg.attacks_for(recipe.defense)
@@ -245,7 +244,7 @@ def run_gia(target: TrainedModel, recipe: Recipe, windows: WindowSet, train_idx:
                 seeds = [derive(recipe.seed, "gia", name, ckpt, b, k) for k in range(n)]
                 jobs.append((name, cfg.attack_settings.get(name, {}), _pack(obs[:n]), seeds))
                 keys.append((name, ckpt, b))
-    results = _run_jobs(jobs, cfg.workers, progress, tuple(recipe.plugins), backend)
+    results = _run_jobs(jobs, cfg.workers, tuple(recipe.plugins), backend)
 
     numbers, per_window = {}, {}
     for (name, ckpt, b), (x_hat, y_hat) in zip(keys, results, strict=True):
@@ -266,8 +265,7 @@ def run_gia(target: TrainedModel, recipe: Recipe, windows: WindowSet, train_idx:
 
 def run_family(bank: Bank, cfg: GiaRunConfig) -> FamilyResult:
     """The family's entry point: every attack and setting at every checkpoint, the headline ('gia.best')."""
-    gia = run_gia(bank.target, bank.recipe, bank.windows, bank.train_idx, cfg, progress=bank.progress,
-                  backend=bank.backend)
+    gia = run_gia(bank.target, bank.recipe, bank.windows, bank.train_idx, cfg, backend=bank.backend)
     out = [Measure(schema.gia_component(a, ckpt, b), k, v) for (a, ckpt, b), nums in gia.numbers.items()
            for k, v in nums.items()]
     h = gia.headline

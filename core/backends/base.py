@@ -13,8 +13,8 @@ from collections.abc import Callable, Iterator, Sequence
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import torch
-from tqdm import tqdm
 
+from core.progress import Progress
 from core.tuning import tune_process
 
 if TYPE_CHECKING:  # the config lives beside the registry it names (core/backends/__init__.py)
@@ -79,12 +79,14 @@ class Backend(abc.ABC):
         threads per task; job: a whole (defense, eps, seed) job (its own resource request)."""
 
     def map(self, task: Task, context: Any, items: Sequence[Any], *, workers: int, threads: int = 1,
-            desc: str = "", progress: bool = False) -> list[Any]:
-        """Results in item order, with a progress bar over finished tasks."""
+            desc: str = "") -> list[Any]:
+        """Results in item order; one progress tick per finished task (core/progress.py)."""
         out: list[Any] = [None] * len(items)
         done = self.imap_unordered(task, context, items, workers=workers, threads=threads)
-        for i, result in tqdm(done, total=len(items), desc=desc, disable=not progress, leave=False):
-            out[i] = result
+        with Progress(desc, len(items)) as progress:  # ends also when a task raises
+            for i, result in done:
+                out[i] = result
+                progress.advance()
         return out
 
     def close(self) -> None:  # noqa: B027 -- optional hook: only a backend that starts something overrides it
