@@ -143,6 +143,20 @@ def test_scores_are_reproducible_per_run_seed_and_another_seed_draws_other_refer
         assert not np.array_equal(first, attack.score(sig, 1, seed=4))
 
 
+@pytest.mark.parametrize("attack", VARIANTS, ids=IDS)
+def test_an_attack_on_references_balancing_cannot_pair_refuses_to_score(attack) -> None:
+    """Two models: the one reference is IN or OUT for each example, never both, so balancing keeps
+    none of it. Scoring must refuse (run_mia turns that into "raise --shadows") instead of returning
+    scores computed from no reference; LOSS reads no reference and scores."""
+    sig = synth(m=2, n=300, seed=13)
+    if attack.references_needed() == 0:
+        assert np.isfinite(attack.score(sig, 0, seed=0)).all()
+        return
+    with pytest.raises(ValueError, match="needs >= 2 reference models|balancing kept none"):
+        attack.score(sig, 0, seed=0)
+    assert attack.bank_needed() >= 4  # a target, a pseudo-target and at least one (IN, OUT) pair
+
+
 def test_threshold_is_chosen_without_target_labels() -> None:
     sig = synth(m=8, n=2000, seed=11)
     attack = Lira()

@@ -195,3 +195,15 @@ def test_rmia_tuned_a_is_the_grid_argmax_on_a_reference_model() -> None:
     # scoring `plain` balances with this stream, which tune_a then uses while model 0 of refs plays target
     assert Rmia(cfg).tune_a(refs, balance_rng(0, refs.n_models, 0)) == cfg.a_grid[int(np.argmax(aucs))]
     assert max(aucs) - min(aucs) > 1e-4  # the grid matters on this data, so the test can fail
+
+
+def test_rmia_with_too_few_references_to_tune_keeps_the_configured_a() -> None:
+    """Two references: the one not playing target is IN or OUT for each example, never both, so
+    balancing keeps none of it and no fold can be scored; the documented fallback is `a`, not the
+    grid's first entry (an argmax over NaN AUCs)."""
+    sig = synth(m=3, n=300, seed=8, delta=0.4)
+    refs = balanced_refs(sig, 0)
+    assert refs.n_models == 2
+    for a in (0.3, 0.7):
+        cfg = RmiaConfig(a=a, a_grid=(0.0, 0.5, 1.0))
+        assert Rmia(cfg).tune_a(refs, balance_rng(0, refs.n_models, 0)) == a

@@ -225,9 +225,10 @@ class MiaAttack(abc.ABC):
         """The fewest bank models (the target included) this configuration runs on. The tightest
         scoring is a threshold pseudo-target's while model 0 is the target: M - 2 references, of
         which a balanced bank (every recording in half of the models) leaves at most 2 floor((M - 2) / 2)
-        after balancing, half on each side."""
+        after balancing, half on each side. Balancing keeps references in (IN, OUT) pairs, so r per side
+        takes 2r of them, and r of either side takes r rounded up to even."""
         r = self.references_needed()
-        return 2 + (2 * r if self.per_side else r)
+        return 2 + (2 * r if self.per_side else r + r % 2)
 
     def requires(self) -> tuple[str, ...]:
         """Optional signals (names in `OPTIONAL`) this configuration reads."""
@@ -248,6 +249,9 @@ class MiaAttack(abc.ABC):
                 raise ValueError(f"{self.name} with this config needs the {name!r} signals")
         if self.references_needed() > 0:
             refs = balance(refs, balance_rng(seed, signals.n_models, target))
+            if not refs.usable.any():  # else every score would come from a fallback over nothing
+                raise ValueError(f"{self.name}: balancing kept none of the {refs.n_models} reference models "
+                                 "(each is IN or OUT for every example, never both)")
         rng = np_rng(seed, "mia", self.name, signals.n_models, target)
         out = np.asarray(self._score(Query.of(signals, target), refs, rng), dtype=np.float64)
         if out.shape != (signals.n_examples,) or not np.all(np.isfinite(out)):

@@ -121,13 +121,16 @@ class Rmia(MiaAttack):
             return float(cfg.a)
         tau2 = self.tau2(refs)
         heldout = refs.pop_loss is not None and cfg.population != "pool" and cfg.mode == "offline"
-        aucs = np.zeros(len(cfg.a_grid))
+        aucs, folds = np.zeros(len(cfg.a_grid)), 0
         for p in range(min(cfg.tune_models, refs.n_models)):
             cols = refs.usable[p]
             labels = refs.keep[p][cols]
             if labels.all() or not labels.any():
                 continue
             others = balance(refs.without(p), rng)  # p's labels must not leak
+            if not others.usable.any():  # one other reference is IN or OUT, never both: nothing to score
+                continue
+            folds += 1
             ref_means = self._ref_means(_logp(others.loss, tau2), others.sides())
             query = Query.of(refs, p)
             pop = None
@@ -138,7 +141,7 @@ class Rmia(MiaAttack):
             for i, a in enumerate(cfg.a_grid):
                 s = self._scores_for(logp_p, ref_means, a, pop, z_cols=cols)
                 aucs[i] += auc(s[cols], labels)
-        return float(cfg.a_grid[int(np.argmax(aucs))])
+        return float(cfg.a_grid[int(np.argmax(aucs))]) if folds else float(cfg.a)
 
     def _ref_means(self, logp_ref: np.ndarray, sides: tuple[np.ndarray, np.ndarray]
                    ) -> tuple[np.ndarray, np.ndarray, int]:
