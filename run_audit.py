@@ -181,13 +181,13 @@ class _Bars(logging.Handler):
 
 
 def show_progress(on: bool) -> None:
-    """Progress bars on stderr (a terminal, not --quiet); otherwise the ticks are plain INFO records,
-    shown with --verbose only."""
+    """Progress bars on stderr (a terminal, not --quiet); otherwise the ticks are DEBUG records,
+    which no CLI level shows."""
     progress = logging.getLogger(PROGRESS_LOGGER)
     for handler in [h for h in progress.handlers if isinstance(h, _Bars)]:
         progress.removeHandler(handler)
         handler.close()
-    progress.setLevel(logging.INFO if on else logging.NOTSET)
+    progress.setLevel(logging.DEBUG if on else logging.NOTSET)  # ticks are DEBUG records
     progress.propagate = not on  # a bar, not also a log line
     if on:
         progress.addHandler(_Bars())

@@ -3,10 +3,10 @@
 A phase (one model's epochs, a backend's tasks) is a `Progress`: it sends a `Tick` to the
 `PROGRESS_LOGGER` logger at its start, after every unit of work and when it ends. Nothing is drawn
 here. The CLI (run_audit.py) attaches a handler that turns the ticks of each phase into one
-progress bar on a terminal; without that handler a tick is an ordinary INFO record, shown only
-where INFO is (`--verbose`) and dropped otherwise, including in worker processes, whose loggers
-inherit the driver's levels but not its handler. A tick costs one `isEnabledFor` check when
-nobody listens.
+progress bar on a terminal; without that handler a tick is a DEBUG record, below the CLI's
+levels (`--verbose` is INFO, where training already logs a line per epoch), so it is dropped,
+also in worker processes, whose loggers get the driver's root and status levels but not its
+handler. A tick costs one `isEnabledFor` check when nobody listens.
 """
 from __future__ import annotations
 
@@ -60,8 +60,8 @@ class Progress:
         self.end()
 
     def _send(self, note: str) -> None:
-        if _log.isEnabledFor(logging.INFO):
+        if _log.isEnabledFor(logging.DEBUG):
             tick = Tick(self.phase, self.desc, self.done, self.total, note, self._ended)
-            _log.info("%s: %d/%d%s%s", self.desc, self.done, self.total, f" ({note})" if note else "",
+            _log.debug("%s: %d/%d%s%s", self.desc, self.done, self.total, f" ({note})" if note else "",
                       " ended" if self._ended else "", extra={"tick": tick})
 

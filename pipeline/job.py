@@ -92,7 +92,8 @@ def clipping_measures(models: list[TrainedModel]) -> list[Measure]:
     out = [Measure(schema.CLIPPING, "n_models", float(len(models))),
            Measure(schema.CLIPPING, "rows", float(rows.sum(axis=1).mean()))]
     for key, vals in per_model.items():
-        out += [Measure(schema.CLIPPING, key, float(vals.mean())),
+        vals = vals[np.isfinite(vals)]  # a model whose epoch sampled no row has no median there
+        out += [Measure(schema.CLIPPING, key, float(vals.mean()) if len(vals) else float("nan")),
                 Measure(schema.CLIPPING, f"{key}_sd", float(vals.std(ddof=1)) if len(vals) > 1 else float("nan"))]
     return out
 

@@ -50,6 +50,12 @@ def test_clipping_measures_weight_each_epoch_by_its_rows_and_summarize_the_bank(
     assert got["ratio_last_sd"] == pytest.approx(np.std([10.0, 2.0], ddof=1))
     assert got["rows"] == 400.0 and got["n_models"] == 2.0
     assert clipping_measures([_Trained([{"train_loss": 1.0}])]) == []  # no clipping, no columns
+    # a model whose first epoch sampled no row has no median there: the bank's is the others'
+    c = _Trained([{"clip_rows": 0.0, "clipped_frac": float("nan"), "clip_ratio_median": float("nan")},
+                  {"clip_rows": 100.0, "clipped_frac": 1.0, "clip_ratio_median": 8.0}])
+    got = {m.metric: m.value for m in clipping_measures([a, b, c])}
+    assert got["ratio_first"] == pytest.approx(22.0) and got["ratio_last"] == pytest.approx(20.0 / 3)
+    assert got["clipped_frac"] == pytest.approx((0.625 + 0.5 + 1.0) / 3)
 
 
 def test_training_records_the_clipping_of_the_real_rows_only() -> None:
@@ -58,17 +64,21 @@ def test_training_records_the_clipping_of_the_real_rows_only() -> None:
     windows = build_windows(recs, stride=40)
     idx = np.arange(len(windows))
     included = np.r_[np.ones(5, bool), np.zeros(5, bool)]
+    # canaries shorter than C = 1, unlike every real row: counting one would pull clipped_frac below 1
     probe = DiracCanaries(included, [("stages.3.0.pw2.weight", i * 257) for i in range(10)],
-                          {"stages.3.0.pw2.weight": 100.0})
+                          {"stages.3.0.pw2.weight": 0.5})
     extras: list[int] = []
     gradients = probe.gradients
     probe.gradients = lambda picked, like, defense: (extras.append(len(picked)), gradients(picked, like, defense))[1]
     released: list[int] = []
+    ratios: list[float] = []
 
     class Counting(DpSgd):  # records how many rows each release gets
         def release(self, grads, *, generator):
             released.append(next(iter(grads.values())).shape[0])
-            return super().release(grads, generator=generator)
+            out = super().release(grads, generator=generator)
+            ratios.extend(self.clip_ratios().tolist())
+            return out
 
     trained = train_model(model_cfg=ModelConfig(variant="pico"), train_cfg=TrainConfig(epochs=2, batch_size=16),
                           windows=windows, train_idx=idx, val_idx=idx[:8],
@@ -77,5 +87,7 @@ def test_training_records_the_clipping_of_the_real_rows_only() -> None:
     history = trained.history
     assert len(history) == 2 and sum(extras) > 0
     assert sum(e["clip_rows"] for e in history) == sum(released) - sum(extras)  # the canaries are left out
-    # an untrained pico's per-example gradients are far longer than C = 1: all clipped, by a large factor
+    # an untrained pico's per-example gradients are far longer than C = 1: all clipped, by a large
+    # factor; the canaries (norm / C = 0.5) are not among them
     assert all(e["clipped_frac"] == 1.0 and e["clip_ratio_median"] > 2.0 for e in history)
+    assert min(ratios) == pytest.approx(0.5, abs=1e-3)  # the canaries did reach the defense unclipped

@@ -26,7 +26,7 @@ def listen():
     logger = logging.getLogger(PROGRESS_LOGGER)
     handler, level, propagate = _Collect(), logger.level, logger.propagate
     logger.addHandler(handler)
-    logger.setLevel(logging.INFO)
+    logger.setLevel(logging.DEBUG)  # ticks are DEBUG records
     logger.propagate = False
     yield handler.ticks
     logger.removeHandler(handler)
@@ -76,3 +76,15 @@ def test_the_cli_draws_one_bar_per_phase_and_removes_it_at_the_end(monkeypatch) 
     finally:
         run_audit.show_progress(False)
     assert not [h for h in logger.handlers if isinstance(h, run_audit._Bars)] and logger.propagate is True
+
+
+def test_without_bars_no_cli_level_shows_a_tick(caplog) -> None:
+    """--verbose (INFO) already logs one line per epoch; the ticks would repeat it, so they sit below it."""
+    run_audit.show_progress(False)
+    caplog.set_level(logging.INFO)
+    with Progress("train target", 2) as p:
+        p.advance()
+    assert not [r for r in caplog.records if r.name == PROGRESS_LOGGER]
+    caplog.set_level(logging.DEBUG)  # a caller who wants them asks for DEBUG
+    Progress("train target", 2).end()
+    assert [r.levelno for r in caplog.records if r.name == PROGRESS_LOGGER] == [logging.DEBUG] * 2
