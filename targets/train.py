@@ -147,7 +147,7 @@ def clip_summary(rows: list[torch.Tensor]) -> dict[str, float]:
     rows. A median of 20 means the typical example's gradient entered the sum 20 times shorter."""
     if not rows:
         return {}
-    r = torch.cat(rows).numpy()  # steps x (B,) -> (rows,)
+    r = torch.cat(rows).float().cpu().numpy()  # steps x (B,) -> (rows,); one copy per epoch, not per step
     if not len(r):
         return {"clip_rows": 0.0, "clipped_frac": float("nan"), "clip_ratio_median": float("nan")}
     return {"clip_rows": float(len(r)), "clipped_frac": float(np.mean(r > 1.0)),
@@ -270,7 +270,7 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
                         f"({label}, defense {defense.name}); lower train.lr or check the data",
                         label, epoch + 1, step + 1, float(loss))
                 if (ratios := defense.clip_ratios()) is not None:  # the real rows; a probe's come last
-                    clip_rows.append(ratios[:len(ratios) - (len(extra) if n_extra else 0)].detach().float().cpu())
+                    clip_rows.append(ratios[:len(ratios) - (len(extra) if n_extra else 0)].detach())  # on its device
                 total += float(loss) * len(picked)
                 count += len(picked)
             train_loss = total / max(count, 1)
