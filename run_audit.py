@@ -83,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ray-address", metavar="ADDR",
                    help="join this existing Ray cluster (with --backend ray; default: start a local Ray)")
     p.add_argument("--quiet", action="store_true", help="no progress bars, no status lines, no table on stdout")
-    p.add_argument("--verbose", action="store_true", help="log progress at INFO level")
+    p.add_argument("--verbose", action="store_true", help="log each epoch and phase at INFO level")
     return p
 
 

@@ -137,7 +137,8 @@ def drawing_calls(path: Path) -> list[str]:
 def test_only_the_cli_draws_on_the_terminal(package: str) -> None:
     """Library code returns numbers and logs; progress goes out as log records (core/progress.py)."""
     for f in sorted((ROOT / package).rglob("*.py")):
-        assert not drawing_calls(f), f"{f.relative_to(ROOT)}: {drawing_calls(f)}; only run_audit.py draws"
+        calls = drawing_calls(f)
+        assert not calls, f"{f.relative_to(ROOT)}: {calls}; only run_audit.py draws"
 
 
 def test_the_drawing_check_catches_each_kind(tmp_path: Path) -> None:
