@@ -25,10 +25,13 @@ from tqdm import tqdm
 from core.backends import BACKENDS, STATUS_LOGGER
 from core.cache import Cache
 from core.errors import ConfigError, InputError, TrainingDiverged
+from core.io import atomic_write_text
 from core.progress import PROGRESS_LOGGER, Tick
+from core.provenance import collect
 from core.tuning import tune_process
 from defenses import BUILTIN, DEFENSES
 from pipeline.config import ATTACK_FAMILIES, AuditConfig
+from pipeline.notes import render_all
 from pipeline.run import (
     build_config,
     check_splits,
@@ -41,11 +44,13 @@ from pipeline.run import (
     write_results,
 )
 from reports.check import CheckResult
+from reports.notes import write_provenance
 from reports.table import diverged_notes, status_line
 from targets.data.sources import check_source, load_recordings
 from targets.data.windows import build_windows
 
 log = logging.getLogger("run_audit")
+REPO = Path(__file__).resolve().parent
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -77,6 +82,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="exit 1 when an attack is stronger than the baseline allows or a proven guarantee "
                         "is violated (the CI gate)")
     p.add_argument("--write-baseline", type=Path, metavar="PATH", help="write a baseline for --check from this run")
+    p.add_argument("--write-notes", action="store_true",
+                   help="regenerate every kept folder's NOTES.md under results/, results/README.md and the generated "
+                        "blocks of README.md and docs/ from the kept folders (docs/results.md), then exit")
     p.add_argument("--device", help="auto | cpu | cuda | cuda:N (default cpu); a missing GPU exits 2")
     p.add_argument("--backend", choices=sorted(BACKENDS),
                    help="where the bank's trainings and the jobs run: local processes (default) or Ray")
@@ -213,6 +221,26 @@ def report(md: str, out: Path, result: CheckResult | None, args: argparse.Namesp
     return 0
 
 
+def _argv(argv: list[str] | None) -> list[str]:
+    return list(sys.argv[1:] if argv is None else argv)
+
+
+def resolve_command(argv: list[str]) -> dict[str, Any]:
+    """The config a recorded command would run with today's code and profiles (a kept folder's
+    settings are compared with it)."""
+    return load_config(build_parser().parse_args(argv)).to_dict()
+
+
+def write_notes(args: argparse.Namespace) -> int:
+    """--write-notes: every generated note of the repository, written atomically."""
+    texts = render_all(REPO, resolve_command)
+    for path, text in texts.items():
+        atomic_write_text(path, text)
+    if not args.quiet:
+        print(f"wrote {len(texts)} generated files (NOTES.md of each kept folder, results/README.md, docs blocks)")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
@@ -221,6 +249,8 @@ def main(argv: list[str] | None = None) -> int:
     tune_process()  # numpy BLAS on one thread, malloc keeps its pages (core/tuning.py)
     show_progress(not args.quiet and sys.stderr.isatty())
     try:
+        if args.write_notes:
+            return write_notes(args)
         if args.report_only is not None:
             if len(args.report_only) > 1 and args.out is None:
                 raise InputError("--report-only given several folders: name the merged run's folder with --out")
@@ -229,6 +259,7 @@ def main(argv: list[str] | None = None) -> int:
             out = args.out or args.report_only[0]
             if args.out is not None:  # a new run folder, complete: config, rows, arrays, then tables and plots
                 start_run_dir(cfg, out)
+                write_provenance(out, collect(_argv(argv), device=cfg.run.device))
                 write_results(out, rows, arrays)
             md, result = finish(rows, arrays, out, cfg, write_baseline_to=args.write_baseline, baseline=baseline)
             return report(md, out, result, args)
@@ -243,6 +274,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     out = args.out or default_run_dir(cfg)
     start_run_dir(cfg, out)
+    write_provenance(out, collect(_argv(argv), device=cfg.run.device))
     try:
         on_job = None if args.quiet else (lambda job_rows: print(status_line(job_rows), flush=True))
         rows, arrays = run_all(cfg, windows, cache=Cache(args.cache), on_job=on_job)

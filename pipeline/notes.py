@@ -1,0 +1,127 @@
+"""The kept run folders under results/, read as data, and every text generated from them: each
+folder's NOTES.md, the index results/README.md, and the generated blocks of README.md and docs/
+(docs/results.md).
+
+`render_all` returns {path: text} and writes nothing; the CLI's `--write-notes` writes it, and
+tests/test_notes.py checks that the committed files equal it. Whether a folder is *current* is
+decided by re-resolving its recorded command with today's code and profiles (`resolve`, the CLI's
+own config builder) and comparing that config with the folder's `config.json`, key by key.
+"""
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from core.errors import InputError
+from core.results import read_rows
+from defenses import BUILTIN
+from reports.notes import KeptFolder, block_specs, folder_notes, index_markdown, replace_blocks, rows_block
+from reports.table import build_table
+
+RESULTS = "results"
+DOCS_WITH_BLOCKS = ("README.md", "docs/findings.md")
+IGNORED = ("compute", "run.plugins")  # where a job ran and where plug-in files lay: not what it computed
+Resolve = Callable[[list[str]], dict[str, Any]]  # CLI arguments -> today's config as a dict
+
+
+def flat(d: Any, prefix: str = "") -> dict[str, Any]:
+    """{'a': {'b': 1}} -> {'a.b': 1}; lists and scalars are leaves."""
+    if not isinstance(d, dict):
+        return {prefix: d}
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        out.update(flat(v, f"{prefix}.{k}" if prefix else str(k)))
+    return out if out or not prefix else {prefix: {}}
+
+
+def differing_keys(kept: dict[str, Any], today: dict[str, Any]) -> tuple[str, ...]:
+    """The dotted keys whose values differ, or that only one of the two configs has."""
+    a, b = flat(kept), flat(today)
+    keys = sorted(k for k in set(a) | set(b) if a.get(k, ...) != b.get(k, ...))
+    return tuple(k for k in keys if not any(k == i or k.startswith(i + ".") for i in IGNORED))
+
+
+def find_folders(repo: Path) -> list[Path]:
+    """Every kept run folder (config.json and results.jsonl) under results/, sorted."""
+    root = repo / RESULTS
+    return sorted(p.parent for p in root.rglob("results.jsonl") if (p.parent / "config.json").is_file())
+
+
+def read_folder(repo: Path, folder: Path, resolve: Resolve) -> KeptFolder:
+    rel = folder.relative_to(repo).as_posix()
+    try:
+        config = json.loads((folder / "config.json").read_text(encoding="utf-8"))
+        rows = tuple(read_rows(folder / "results.jsonl"))
+        prov_path = folder / "provenance.json"
+        provenance = json.loads(prov_path.read_text(encoding="utf-8")) if prov_path.exists() else None
+    except (OSError, json.JSONDecodeError, TypeError) as exc:
+        raise InputError(f"{rel}: not a readable run folder ({exc})") from exc
+    argv = (provenance or {}).get("argv")
+    if not isinstance(argv, list):
+        return KeptFolder(path=rel, config=config, provenance=provenance, rows=rows, differs=None,
+                          why_not_comparable="its command was not recorded")
+    try:
+        today = resolve([str(a) for a in argv])
+    except InputError as exc:
+        return KeptFolder(path=rel, config=config, provenance=provenance, rows=rows, differs=None,
+                          why_not_comparable=f"today's code refuses its command: {exc}")
+    return KeptFolder(path=rel, config=config, provenance=provenance, rows=rows,
+                      differs=differing_keys(config, today))
+
+
+def _order(rows: list) -> list:
+    """Rows in the order of `--defense all` (plug-ins after the built-ins), then eps, then seed."""
+    def key(r: Any) -> tuple:
+        rank = BUILTIN.index(r.defense) if r.defense in BUILTIN else len(BUILTIN)
+        return rank, r.defense, -1.0 if r.eps_target is None else r.eps_target, r.seed
+    return sorted(rows, key=key)
+
+
+def render_block(spec: str, folders: list[KeptFolder]) -> str:
+    """A block's body from its spec: `headline FOLDER [eps=E]` (the kept folders under FOLDER, only
+    the jobs at eps E and those without eps) or `grid FOLDER` (every job under FOLDER)."""
+    parts = spec.split()
+    if len(parts) not in (2, 3) or parts[0] not in ("headline", "grid"):
+        raise InputError(f"generated block {spec!r}: expected 'headline FOLDER [eps=E]' or 'grid FOLDER'")
+    source = parts[1].rstrip("/")
+    chosen = [f for f in folders if f.path == source or f.path.startswith(source + "/")]
+    if not chosen:
+        raise InputError(f"generated block {spec!r}: no kept run folder under {source}")
+    rows = [r for f in chosen for r in f.rows]
+    if len(parts) == 3:
+        if not parts[2].startswith("eps="):
+            raise InputError(f"generated block {spec!r}: the third part is eps=E")
+        eps = float(parts[2][4:])
+        rows = [r for r in rows if r.eps_target is None or r.eps_target == eps]
+        used = {(r.defense, r.eps_target) for r in rows}
+        chosen = [f for f in chosen if any((r.defense, r.eps_target) in used for r in f.rows)]
+    return rows_block(chosen, build_table(_order(rows)), source)
+
+
+def render_all(repo: Path, resolve: Resolve) -> dict[Path, str]:
+    """Every generated text of the repository at `repo`: {path: text}."""
+    folders = [read_folder(repo, f, resolve) for f in find_folders(repo)]
+    out: dict[Path, str] = {repo / f.path / "NOTES.md": folder_notes(f) for f in folders}
+    if folders:
+        out[repo / RESULTS / "README.md"] = index_markdown(folders, RESULTS)
+    for doc in DOCS_WITH_BLOCKS:
+        path = repo / doc
+        if path.exists():
+            text = path.read_text(encoding="utf-8")
+            if block_specs(text):
+                try:
+                    out[path] = replace_blocks(text, lambda spec: render_block(spec, folders))
+                except ValueError as exc:
+                    raise InputError(f"{doc}: {exc}") from exc
+    return out
+
+
+def stale_generated(repo: Path, resolve: Resolve) -> list[Path]:
+    """The generated files whose committed text differs from what `render_all` gives (or that are missing)."""
+    out = []
+    for path, text in render_all(repo, resolve).items():
+        if not path.exists() or path.read_text(encoding="utf-8") != text:
+            out.append(path)
+    return out

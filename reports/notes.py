@@ -1,0 +1,285 @@
+"""Notes that write themselves: a kept run folder's NOTES.md, the index of kept folders, and the
+generated blocks of the README and docs/ (docs/results.md says how they are used).
+
+Every text here is a pure function of a folder's own files (`config.json`, `results.jsonl`,
+`provenance.json`), so regenerating it gives the same bytes, and a test can tell a hand-edited
+or stale note from a current one. Nothing here measures: numbers come from the table pivot
+(reports/table.py), and each rate is shown with its interval and sample size, each bound with its
+ceiling, as in the tables.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from core.io import atomic_write_text
+from core.results import Row
+from reports.table import build_table, row_label
+
+Cell = float | str | None
+GENERATOR = "python run_audit.py --write-notes"
+BEGIN = re.compile(r"<!-- begin generated: (?P<spec>[^>]*?) -->\n")
+END = "<!-- end generated -->"
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class KeptFolder:
+    """One kept run folder, as read by pipeline/notes.py: its rows, raw config and provenance, and
+    whether re-running its command today would use the settings it was made with."""
+
+    path: str  # relative to the repository, with "/" separators
+    config: dict[str, Any]
+    provenance: dict[str, Any] | None
+    rows: tuple[Row, ...]
+    differs: tuple[str, ...] | None  # dotted config keys that differ from today's; None: not comparable
+    why_not_comparable: str = ""
+
+    @property
+    def current(self) -> bool:
+        return self.differs is not None and not self.differs
+
+
+def write_provenance(out_dir: str | Path, provenance: dict[str, Any]) -> None:
+    """provenance.json of a run folder (core/provenance.py collects it), written atomically."""
+    atomic_write_text(Path(out_dir) / "provenance.json", json.dumps(provenance, indent=2, sort_keys=True) + "\n")
+
+
+# -- cells -------------------------------------------------------------------------------------------
+def _num(v: Cell, digits: int) -> str:
+    return "--" if not isinstance(v, int | float) or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
+
+
+def _pm(row: dict[str, Cell], col: str, digits: int, scale: float = 1.0) -> str:
+    """The mean, and '± sd' over seeds where the row has several."""
+    v = row.get(col)
+    if not isinstance(v, int | float):
+        return "--"
+    text = _num(scale * v, digits)
+    std = row.get(col + "_std")
+    return text + (f" ± {_num(scale * std, digits)}" if isinstance(std, int | float) else "")
+
+
+def _interval(row: dict[str, Cell], col: str, digits: int, scale: float = 1.0) -> str:
+    lo, hi = row.get(col + "_lo"), row.get(col + "_hi")
+    if not (isinstance(lo, int | float) and isinstance(hi, int | float)):
+        return ""
+    return f" [{_num(scale * lo, digits)}, {_num(scale * hi, digits)}]"
+
+
+def _count(v: Cell) -> str:
+    return f"{v:.0f}" if isinstance(v, int | float) else "--"
+
+
+def _bound(row: dict[str, Cell], col: str) -> str:
+    return f"{_pm(row, col, 2)} ({_num(row.get(col + '_max'), 2)})"
+
+
+HEADLINE_HEAD = ("defense", "unit", "eps", "claim: run / step", "step eps_lb (ceiling)", "verdict",
+                 "one-run eps_lb (ceiling)", "verdict", "MIA: attack, AUC [95 %], n", "GIA success % [95 %] of n",
+                 "TRA advantage, points [95 %], p, n", "ATE, bank mean (sd), m", "naive ATE, m")
+
+
+def headline_cells(row: dict[str, Cell]) -> list[str]:
+    """One row of the headline table: the claim, both audits with their ceilings, the three attack
+    families with intervals and sample sizes, and utility against the constant-speed baseline."""
+    if row.get("diverged"):
+        tail = [f"diverged: {row['diverged']}"] + [""] * 4
+    else:
+        mia = "--" if row.get("mia_auc") is None else (
+            f"{row.get('mia_attack')} {_pm(row, 'mia_auc', 3)}{_interval(row, 'mia_auc', 3)}, "
+            f"{_count(row.get('mia_nonmembers'))}")
+        gia = "--" if row.get("gia_success") is None else (
+            f"{_pm(row, 'gia_success', 1, 100)}{_interval(row, 'gia_success', 1, 100)} of {_count(row.get('gia_n'))}")
+        tra = "--" if row.get("tra_advantage") is None else (
+            f"{_pm(row, 'tra_advantage', 1, 100)}{_interval(row, 'tra_advantage', 1, 100)}, "
+            f"{_num(row.get('tra_p'), 3)}, {_count(row.get('tra_n'))}")
+        ate = "--" if row.get("ate") is None else f"{_pm(row, 'ate', 2)} ({_num(row.get('ate_sd'), 2)})"
+        tail = [mia, gia, tra, ate, _num(row.get("ate_naive"), 2)]
+    claim = "--" if row.get("eps_claimed") in (None, "inf") else (
+        f"{_num(row.get('eps_claimed'), 3)} / {_num(row.get('eps_step_claimed'), 2)}")
+    eps = "--" if row.get("eps_target") is None else f"{row['eps_target']:g}"
+    head = [f"`{row['defense']}`", str(row.get("privacy_unit") or "--"), eps, claim, _bound(row, "eps_lb_step"),
+            str(row.get("verdict_step") or "--"), _bound(row, "eps_lb_onerun"), str(row.get("verdict_onerun") or "--")]
+    return head + tail
+
+
+def markdown_table(head: tuple[str, ...], body: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
+    return "\n".join(lines + ["| " + " | ".join(cells) + " |" for cells in body]) + "\n"
+
+
+def headline_table(table: list[dict[str, Cell]], marks: dict[tuple[str, float | None], str] | None = None) -> str:
+    """The headline table of table rows; `marks` appends a footnote mark to a row's defense."""
+    body = []
+    for row in table:
+        cells = headline_cells(row)
+        mark = (marks or {}).get((str(row["defense"]), row["eps_target"]), "")
+        cells[0] += mark
+        body.append(cells)
+    return markdown_table(HEADLINE_HEAD, body)
+
+
+# -- a folder's notes --------------------------------------------------------------------------------
+def _provenance_lines(folder: KeptFolder) -> list[str]:
+    p = folder.provenance
+    if not p:
+        return ["- provenance: not recorded (the folder has no provenance.json)"]
+    out = [f"- command: `{p.get('command') or 'not recorded'}`"]
+    if p.get("commit"):
+        out.append(f"- code: commit {p['commit']}" + (" with uncommitted changes" if p.get("dirty") else ""))
+    if p.get("added_in"):
+        out.append(f"- added to the repository in commit {p['added_in']}")
+    machine = [f"{p['cores']} CPU cores" if p.get("cores") else "cores not recorded",
+               f"device {p.get('device') or 'not recorded'}"]
+    if p.get("gpu"):
+        machine.append(str(p["gpu"]))
+    if p.get("torch"):
+        machine.append(f"torch {p['torch']}")
+    out.append("- machine: " + ", ".join(machine))
+    if not p.get("recorded", True):
+        out.append(f"- how this was recorded: {p.get('note') or 'backfilled after the run'}")
+    return out
+
+
+def _job_caveats(rows: list[Row]) -> list[str]:
+    """What the run itself recorded that a reader must know: per job, from its rows."""
+    by_job: dict[tuple, dict[tuple[str, str], Any]] = {}
+    for r in rows:
+        by_job.setdefault((r.defense, r.eps_target, r.seed), {})[(r.component, r.metric)] = r.value
+    out = []
+    for (defense, eps, seed), v in by_job.items():
+        label = f"{row_label(defense, eps)} (seed {seed})"
+        notes = []
+        if v.get(("run", "diverged")):
+            notes.append(f"training diverged: {v[('run', 'diverged')]}")
+        for comp, name in (("audit.step", "step audit"), ("audit.onerun", "one-run audit")):
+            lb, ceiling = v.get((comp, "eps_lb")), v.get((comp, "max_certifiable"))
+            if isinstance(lb, int | float) and isinstance(ceiling, int | float):
+                if lb >= ceiling - 1e-9:
+                    notes.append(f"{name} bound at its ceiling {ceiling:.2f}: the true loss may be larger")
+                elif lb <= 0:
+                    notes.append(f"{name} bound 0: inconclusive, not evidence that the claim holds")
+        fpr_min = v.get(("mia.best", "fpr_min"))
+        if isinstance(fpr_min, int | float) and fpr_min > 0.01:
+            notes.append(f"MIA's smallest resolvable FPR is {100 * fpr_min:.2f} %: TPR at 1 % FPR is n/a")
+        if v.get(("run", "job_from_cache")):
+            notes.append("the job was read from the cache: its numbers and wall time are those of the run that "
+                         "computed it")
+        n_models, cached = v.get(("run", "n_models")), v.get(("run", "models_from_cache"))
+        if isinstance(cached, int | float) and cached > 0:
+            notes.append(f"{cached:.0f} of {_count(n_models)} bank models came from the cache")
+        if notes:
+            out.append(f"- {label}: " + "; ".join(notes))
+    return out
+
+
+def _sizes(table: list[dict[str, Cell]]) -> list[str]:
+    out = []
+    for row in table:
+        parts = []
+        if row.get("mia_nonmembers") is not None:
+            parts.append(f"MIA {_count(row['mia_nonmembers'])} non-member scores from "
+                         f"{_count(row.get('mia_nonmember_recordings'))} recordings")
+        if row.get("gia_n") is not None:
+            parts.append(f"GIA {_count(row['gia_n'])} windows")
+        if row.get("tra_n") is not None:
+            parts.append(f"TRA {_count(row['tra_n'])} segment pairs")
+        if parts:
+            out.append(f"- {row_label(str(row['defense']), row['eps_target'])}: " + ", ".join(parts))
+    return out
+
+
+def folder_notes(folder: KeptFolder) -> str:
+    """NOTES.md of one kept folder."""
+    cfg = folder.config
+    run = cfg.get("run", {}) if isinstance(cfg.get("run"), dict) else {}
+    rows = list(folder.rows)
+    table = build_table(rows)
+    wall = [r.value for r in rows if (r.component, r.metric) == ("run", "wall_s") and isinstance(r.value, float)]
+    seeds = sorted({r.seed for r in rows})
+    lines = [f"# `{folder.path}`", "",
+             f"Generated by `{GENERATOR}` from this folder's config.json, results.jsonl and provenance.json. "
+             "Do not edit: regenerate.", "", "## How it was made", ""]
+    lines += _provenance_lines(folder)
+    lines += [f"- profile: {cfg.get('profile', 'not recorded')}; defenses: {', '.join(run.get('defenses', []))}; "
+              f"eps: {', '.join(f'{e:g}' for e in run.get('eps', []))}; run seeds: {', '.join(map(str, seeds))}",
+              f"- wall time: {sum(wall):.0f} s over {len(wall)} job(s) (`run/wall_s` in results.jsonl)", "",
+              "## Results", "", headline_table(table).rstrip("\n"), "",
+              "Every column of every row: `table.md`, `table.csv`, `table.tex`; every number: `results.jsonl`. "
+              "Columns: docs/columns.md.", "", "## Sample sizes", ""]
+    lines += _sizes(table) or ["- none recorded"]
+    lines += ["", "## Caveats the run recorded", ""]
+    lines += _job_caveats(rows) or ["- none"]
+    return "\n".join(lines) + "\n"
+
+
+# -- the index ---------------------------------------------------------------------------------------
+def _status(folder: KeptFolder) -> str:
+    if folder.differs is None:
+        return f"not comparable ({folder.why_not_comparable})" if folder.why_not_comparable else "not comparable"
+    if not folder.differs:
+        return "current"
+    shown = ", ".join(f"`{k}`" for k in folder.differs[:4]) + (" ..." if len(folder.differs) > 4 else "")
+    return f"older settings: {len(folder.differs)} differ ({shown})"
+
+
+def index_markdown(folders: list[KeptFolder], root: str) -> str:
+    """results/README.md: one line per kept folder, and whether today's code would run it alike."""
+    lines = [f"# Kept run folders under `{root}/`", "",
+             f"Generated by `{GENERATOR}`; do not edit. Each folder is a finished run, kept as data: its `NOTES.md` "
+             "says how it was made and what it recorded, and `python run_audit.py --report-only FOLDER --out DIR` "
+             "rebuilds its tables. \"current\" means re-running the folder's command with today's code and "
+             "profiles would use the same settings; \"older settings\" lists the config keys that differ, so its "
+             "numbers are an earlier experiment's and are not merged with current ones silently.", "",
+             "| folder | profile | jobs | seeds | wall time, s | settings | notes |", "|---|---|---|---|---|---|---|"]
+    for f in folders:
+        jobs = sorted({row_label(r.defense, r.eps_target) for r in f.rows})
+        wall = sum(r.value for r in f.rows if (r.component, r.metric) == ("run", "wall_s")
+                   and isinstance(r.value, float))
+        seeds = sorted({r.seed for r in f.rows})
+        rel = f.path[len(root) + 1:] if f.path.startswith(root + "/") else f.path
+        lines.append(f"| `{rel}` | {f.config.get('profile', '--')} | {', '.join(jobs)} | "
+                     f"{', '.join(map(str, seeds))} | {wall:.0f} | {_status(f)} | [NOTES.md]({rel}/NOTES.md) |")
+    current = sum(f.current for f in folders)
+    lines += ["", f"{current} of {len(folders)} folders are current."]
+    return "\n".join(lines) + "\n"
+
+
+# -- generated blocks --------------------------------------------------------------------------------
+def replace_blocks(text: str, render: Callable[[str], str]) -> str:
+    """Every `<!-- begin generated: SPEC -->` ... `<!-- end generated -->` block of `text` with its
+    body replaced by `render(SPEC)`; ValueError names a block that is not closed."""
+    out, at = [], 0
+    for m in BEGIN.finditer(text):
+        if m.start() < at:
+            continue
+        end = text.find(END, m.end())
+        if end < 0:
+            raise ValueError(f"generated block {m.group('spec')!r} has no {END!r}")
+        out += [text[at:m.end()], render(m.group("spec").strip())]
+        at = end
+    return "".join(out) + text[at:]
+
+
+def block_specs(text: str) -> list[str]:
+    return [m.group("spec").strip() for m in BEGIN.finditer(text)]
+
+
+def rows_block(folders: list[KeptFolder], table: list[dict[str, Cell]], source: str) -> str:
+    """A generated block: the headline table of `table` (rows of `folders`), with the folders it
+    comes from and a mark on every row whose folder was made with older settings."""
+    stale = {(r.defense, r.eps_target) for f in folders if not f.current for r in f.rows}
+    marks = {k: " †" for k in stale}
+    lines = [f"From the kept folders under `{source}` ({len(folders)} folders; how each was made: its NOTES.md, "
+             f"listed in results/README.md). One line per (defense, eps); `n` is the sample size behind each rate, "
+             "the ceiling in brackets is the largest bound the audit could certify.", "",
+             headline_table(table, marks).rstrip("\n")]
+    if stale:
+        lines += ["", "† made with settings that differ from today's profile (results/README.md lists which); "
+                  "re-run the folder's command to measure it with today's code."]
+    return "\n".join(lines) + "\n"

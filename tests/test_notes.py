@@ -1,0 +1,146 @@
+"""Generated notes: every kept folder's NOTES.md, results/README.md and the generated blocks of the
+README and docs/ equal what `python run_audit.py --write-notes` produces from the kept folders;
+the README stays a front door (size, no commit hashes, machine paths or timings in its prose);
+each check fails on a planted edit."""
+from __future__ import annotations
+
+import json
+import re
+import shutil
+from pathlib import Path
+
+import pytest
+
+import run_audit
+from core.provenance import collect
+from core.results import Row
+from pipeline.notes import differing_keys, render_all, stale_generated
+from reports.notes import END, KeptFolder, block_specs, folder_notes, replace_blocks
+
+ROOT = Path(__file__).resolve().parents[1]
+README_LIMIT = 15_000
+HASH = re.compile(r"\b(?=[0-9a-f]*[a-f])(?=[0-9a-f]*[0-9])[0-9a-f]{7,40}\b")
+MACHINE_PATH = re.compile(r"(?<![\w.])(?:/work/|/tmp/|/home/|/root/|/Users/|/mnt/|/var/|[A-Z]:\\)")
+TIMING = re.compile(r"\b\d+(?:\.\d+)?\s?(?:ms|s|sec|seconds?|min|minutes?|h|hours?)\b(?!-)")
+
+
+def prose(text: str) -> str:
+    """The README without its generated blocks (those are the kept folders' numbers)."""
+    return re.sub(r"<!-- begin generated:.*?" + re.escape(END), "", text, flags=re.S)
+
+
+def prose_problems(text: str) -> list[str]:
+    body = prose(text)
+    found = [f"commit hash {m}" for m in HASH.findall(body)]
+    found += [f"machine path {m}" for m in MACHINE_PATH.findall(body)]
+    found += [f"timing {m}" for m in TIMING.findall(body)]
+    return found
+
+
+def test_the_readme_is_a_front_door() -> None:
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    assert len(text.encode()) <= README_LIMIT, f"README.md is {len(text.encode())} bytes, over {README_LIMIT}"
+    assert prose_problems(text) == []
+    assert block_specs(text), "the README's headline table is a generated block"
+
+
+@pytest.mark.parametrize("planted", ["Built at commit 7e20771 on main.", "See /work/main/runs/x.",
+                                     "It takes 792 s on 2 cores.", "about 13 minutes"])
+def test_the_prose_rules_catch_a_planted_line(planted: str) -> None:
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    assert prose_problems(text + "\n" + planted + "\n")
+
+
+def test_numbers_inside_a_generated_block_are_not_prose() -> None:
+    assert prose_problems("a <!-- begin generated: x -->\n took 792 s at 7e20771\n<!-- end generated --> b") == []
+
+
+def test_every_generated_file_is_current() -> None:
+    stale = [str(p.relative_to(ROOT)) for p in stale_generated(ROOT, run_audit.resolve_command)]
+    assert stale == [], f"regenerate with `python run_audit.py --write-notes`: {stale}"
+
+
+def _copy_repo_texts(tmp_path: Path) -> Path:
+    shutil.copytree(ROOT / "results", tmp_path / "results")
+    (tmp_path / "docs").mkdir()
+    for doc in ("README.md", "docs/findings.md"):
+        shutil.copy(ROOT / doc, tmp_path / doc)
+    return tmp_path
+
+
+def test_a_planted_edit_in_a_generated_text_is_found(tmp_path: Path) -> None:
+    repo = _copy_repo_texts(tmp_path)
+    assert stale_generated(repo, run_audit.resolve_command) == []
+    readme = repo / "README.md"
+    text = readme.read_text(encoding="utf-8")
+    block = text[text.index("<!-- begin generated"):text.index(END)]
+    number = re.search(r"\d+\.\d\d", block).group(0)
+    readme.write_text(text.replace(block, block.replace(number, "9" + number, 1)), encoding="utf-8")
+    notes = next((repo / "results").rglob("NOTES.md"))
+    notes.write_text(notes.read_text(encoding="utf-8") + "hand-written line\n", encoding="utf-8")
+    assert set(stale_generated(repo, run_audit.resolve_command)) == {readme, notes}
+
+
+def test_write_notes_regenerates_what_is_stale(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    repo = _copy_repo_texts(tmp_path)
+    index = repo / "results" / "README.md"
+    index.write_text("stale\n", encoding="utf-8")
+    monkeypatch.setattr(run_audit, "REPO", repo)
+    assert run_audit.main(["--write-notes", "--quiet"]) == 0
+    assert stale_generated(repo, run_audit.resolve_command) == []
+
+
+def _row(metric: str, value, component: str = "run", defense: str = "dpsgd", eps: float | None = 1.0) -> Row:
+    return Row(defense=defense, eps_target=eps, seed=0, component=component, metric=metric, value=value)
+
+
+def test_a_folders_notes_say_what_the_run_recorded() -> None:
+    rows = (_row("eps_lb", 4.41, "audit.onerun"), _row("max_certifiable", 4.41, "audit.onerun"),
+            _row("eps_lb", 0.0, "audit.step"), _row("max_certifiable", 11.82, "audit.step"),
+            _row("fpr_min", 0.02, "mia.best"), _row("diverged", "shadow 3 at epoch 2, step 5 (loss nan)"),
+            _row("job_from_cache", 1.0), _row("models_from_cache", 2.0), _row("n_models", 8.0),
+            _row("wall_s", 12.5))
+    prov = collect(["--defense", "dpsgd", "--eps", "1"], device="cpu")
+    text = folder_notes(KeptFolder(path="results/x", config={"profile": "smoke", "run": {"defenses": ["dpsgd"],
+                                                                                         "eps": [1.0]}},
+                                   provenance=prov, rows=rows, differs=()))
+    assert "python run_audit.py --defense dpsgd --eps 1" in text
+    assert f"{prov['cores']} CPU cores" in text
+    assert "one-run audit bound at its ceiling 4.41" in text
+    assert "step audit bound 0: inconclusive" in text
+    assert "TPR at 1 % FPR is n/a" in text
+    assert "training diverged: shadow 3 at epoch 2" in text
+    assert "2 of 8 bank models came from the cache" in text
+    assert "wall time: 12 s over 1 job(s)" in text
+
+
+def test_a_block_without_its_end_is_refused() -> None:
+    with pytest.raises(ValueError, match="has no"):
+        replace_blocks("<!-- begin generated: grid results -->\nno end", lambda spec: "")
+    assert replace_blocks("a\n<!-- begin generated: s -->\nold\n" + END + "\nb", lambda s: f"new {s}\n") == (
+        "a\n<!-- begin generated: s -->\nnew s\n" + END + "\nb")
+
+
+def test_differing_keys_name_every_difference_but_where_it_ran() -> None:
+    kept = {"train": {"lr": 0.001, "epochs": 8}, "gia": {"extra": {"gani": ["adaptive"]}}, "compute": {"a": 1},
+            "run": {"plugins": ["/x.py"], "seed": 0}}
+    today = {"train": {"lr": 0.01, "epochs": 8}, "gia": {}, "compute": {"a": 2}, "run": {"plugins": [], "seed": 0}}
+    assert differing_keys(kept, today) == ("gia", "gia.extra.gani", "train.lr")
+    assert differing_keys(today, today) == ()
+
+
+def test_provenance_records_the_command_and_the_machine(tmp_path: Path) -> None:
+    prov = collect(["--profile", "smoke", "--defense", "none"], device="cpu")
+    assert prov["command"] == "python run_audit.py --profile smoke --defense none"
+    assert prov["argv"] == ["--profile", "smoke", "--defense", "none"] and prov["recorded"] is True
+    assert prov["cores"] >= 1 and prov["device"] == "cpu" and prov["torch"]
+    json.dumps(prov)  # a plain JSON record
+
+
+def test_every_kept_folder_has_provenance_and_is_rendered() -> None:
+    texts = render_all(ROOT, run_audit.resolve_command)
+    folders = sorted(p.parent for p in (ROOT / "results").rglob("results.jsonl"))
+    assert folders
+    for folder in folders:
+        assert (folder / "provenance.json").is_file(), f"{folder.relative_to(ROOT)} has no provenance.json"
+        assert folder / "NOTES.md" in texts
