@@ -12,9 +12,11 @@ column with a value and an absolute tolerance, plus the audit verdicts:
 "higher = stronger attack"), when a sample size (gia_n, tra_n; mia_fpr_min rising) shrank, when a
 proven guarantee's verdict is `violated`, when any verdict turns
 from not violated to `violated`, or when the run lacks a row or a number the baseline has (a gate
-that cannot compare must not pass). Tolerances: with one seed, the per-metric defaults below, sized
-from the seed-to-seed spread measured on the `smoke` profile (README, "CI gate"); with several seeds,
-the larger of that default and 3 standard deviations across the seeds. Edit the file to tighten them.
+that cannot compare must not pass). Which columns are gated, in which direction and with which
+default tolerance is each column's own record in the catalogue (`reports/columns.py`), so a
+tolerance follows its column's name. Tolerances: with one seed, those defaults, sized from the
+seed-to-seed spread measured on the `smoke` profile (README, "CI gate"); with several seeds, the
+larger of that default and 3 standard deviations across the seeds. Edit the file to tighten them.
 """
 from __future__ import annotations
 
@@ -26,17 +28,12 @@ from typing import Any
 
 from core.errors import InputError
 from core.io import atomic_write_text
-from core.schema import GATED, GATED_FALLING, NOT_ATTACK_STRENGTH, PROVEN, VERDICT_COLUMNS
+from core.schema import PROVEN
+from reports.columns import views
 from reports.table import row_label
 
 FORMAT = 1
 Z_SEEDS = 3.0
-VERDICTS = VERDICT_COLUMNS
-# absolute tolerances of the gated columns (fractions, AUC, epsilon), in schema.GATED order; mia_fpr_min,
-# gia_n and tra_n are fixed by the design (sample sizes), so any change in the failing direction fails
-_TOLERANCES = (0.10, 0.10, 0.15, 0.15, 0.15, 0.50, 0.30, 0.30, 1.0, 1.0, 0.10, 0.10, 0.10, 0.10, 0.15, 0.15, 0.0,
-               0.50, 0.50, 0.30, 0.30, 0.30, 0.30, 0.0, 0.0)
-DEFAULT_TOLERANCE: dict[str, float] = dict(zip(GATED, _TOLERANCES, strict=True))
 Cell = float | str | None
 
 
@@ -61,16 +58,17 @@ def _label(key: tuple[str, float | None]) -> str:
 def make_baseline(table: list[dict[str, Cell]], *, profile: str, config_digest: str) -> dict[str, Any]:
     """A baseline from a finished run's table rows (reports.table.build_table)."""
     rows = []
+    view = views()
     for row in table:
         metrics = {}
-        for m, floor in DEFAULT_TOLERANCE.items():
+        for m, floor in view.default_tolerance.items():
             v = row.get(m)
             if isinstance(v, int | float) and math.isfinite(v):
                 std = row.get(m + "_std")
                 tol = max(floor, Z_SEEDS * std) if isinstance(std, int | float) and math.isfinite(std) else floor
                 metrics[m] = {"value": float(v), "tolerance": float(tol)}
         rows.append({"defense": row["defense"], "eps_target": row["eps_target"], "guarantee": row.get("guarantee"),
-                     "metrics": metrics, "verdicts": {v: row.get(v) for v in VERDICTS}})
+                     "metrics": metrics, "verdicts": {v: row.get(v) for v in view.verdicts}})
     seeds = max([int(r.get("seeds") or 1) for r in table] or [1])
     return {"format": FORMAT, "profile": profile, "config_digest": config_digest, "seeds": seeds, "rows": rows}
 
@@ -105,6 +103,7 @@ def check(table: list[dict[str, Cell]], baseline: dict[str, Any]) -> CheckResult
     ours = {_key(r["defense"], r["eps_target"]): r for r in table}
     failures: list[str] = []
     compared = 0
+    view = views()
     for base in baseline["rows"]:
         key = _key(base["defense"], base.get("eps_target"))
         row = ours.get(key)
@@ -117,14 +116,15 @@ def check(table: list[dict[str, Cell]], baseline: dict[str, Any]) -> CheckResult
                 failures.append(f"{_label(key)}: {m} was not measured in this run (baseline {entry['value']:.4g})")
                 continue
             compared += 1
-            why = NOT_ATTACK_STRENGTH.get(m, "attack stronger")
-            if m in GATED_FALLING and v < entry["value"] - entry["tolerance"]:
+            why = view.gate_reason.get(m, "attack stronger")
+            falling = view.gated.get(m) == "falling"
+            if falling and v < entry["value"] - entry["tolerance"]:
                 failures.append(f"{_label(key)}: {m} = {v:.4g} is below the baseline {entry['value']:.4g} "
                                 f"- tolerance {entry['tolerance']:.4g} ({why})")
-            elif m not in GATED_FALLING and v > entry["value"] + entry["tolerance"]:
+            elif not falling and v > entry["value"] + entry["tolerance"]:
                 failures.append(f"{_label(key)}: {m} = {v:.4g} exceeds the baseline {entry['value']:.4g} "
                                 f"+ tolerance {entry['tolerance']:.4g} ({why})")
-        for vname in VERDICTS:
+        for vname in view.verdicts:
             now, before = row.get(vname), (base.get("verdicts") or {}).get(vname)
             if now != "violated":
                 continue

@@ -1,8 +1,9 @@
 """results.jsonl rows -> the table: a pivot, computing no metric (docs/architecture.md section 3).
 
-`core.schema.COLUMNS` fixes the CSV schema; `core.schema.SOURCES` names the (component, metric) row
-each measured column comes from. Rows of several seeds are averaged (with a `_std` column when
-there is more than one seed).
+The column catalogue (`reports/columns.py`, read at call time through `views()`) fixes the CSV's
+columns, the (component, metric) row each measured column comes from, the summary's columns and how
+each cell is shown. Rows of several seeds are averaged (with a `_std` column when there is more
+than one seed).
 Columns whose attack has not run are left empty, never filled with a guess; a row whose training
 diverged says where in its `diverged` column, and its unmeasured columns stay empty.
 """
@@ -14,19 +15,8 @@ from pathlib import Path
 
 from core.io import atomic_write_text
 from core.results import Row
-from core.schema import (
-    CEILINGS,
-    COLUMNS,
-    DIVERGED,
-    FRACTIONS,
-    INTERVALS,
-    NO_STD,
-    RESOLVED_BY,
-    SAMPLE_SIZES,
-    SOURCES,
-    STATUS,
-    SUMMARY,
-)
+from core.schema import DIVERGED
+from reports.columns import views
 from reports.paper import PAPER_EPS, PAPER_LABELS, PAPER_ROWS
 
 Cell = float | str | None
@@ -38,10 +28,11 @@ def row_label(defense: str, eps: float | None) -> str:
 
 
 def build_table(rows: list[Row]) -> list[dict[str, Cell]]:
-    """One dict per (defense, eps_target), in first-seen order, with the COLUMNS keys."""
+    """One dict per (defense, eps_target), in first-seen order, with the catalogue's columns as keys."""
     groups: dict[tuple, dict[str, list]] = defaultdict(lambda: defaultdict(list))
     seeds: dict[tuple, set[int]] = defaultdict(set)
-    wanted = {v: k for k, v in SOURCES.items()}
+    view = views()
+    wanted = {src: col for col, src in view.sources.items()}
     for r in rows:
         key = (r.defense, r.eps_target)
         seeds[key].add(r.seed)
@@ -51,7 +42,7 @@ def build_table(rows: list[Row]) -> list[dict[str, Cell]]:
     table = []
     for key in seeds:
         out: dict[str, Cell] = {"defense": key[0], "eps_target": key[1], "seeds": len(seeds[key])}
-        for col in COLUMNS:
+        for col in view.columns:
             if col in out:
                 continue
             # NaN is "measured but undefined" (e.g. an unresolvable TPR): like results.jsonl's null
@@ -78,14 +69,14 @@ def _fmt(v: Cell, col: str, percent: bool = False) -> str:
     if v is None:
         return "--" if percent else ""
     if isinstance(v, float):
-        if percent and col in FRACTIONS:
+        if percent and col in views().fractions:
             return f"{100 * v:.1f}"
         return f"{v:.4g}"
     return str(v)
 
 
 def to_csv(table: list[dict[str, Cell]]) -> str:
-    cols = COLUMNS + sorted({k for row in table for k in row if k.endswith("_std")})
+    cols = list(views().columns) + sorted({k for row in table for k in row if k.endswith("_std")})
     lines = [",".join(cols)]
     for row in table:
         cells = []
@@ -102,13 +93,14 @@ PAPER_COLS = {"mia_success", "gia_similarity", "tra_success", "ate"}
 def _cell(row: dict[str, Cell], col: str) -> str:
     """A summary cell: the mean, "± std" when the row has several seeds, "[lo, hi]" for a column with
     a 95% interval, and "n/a" where the sample cannot resolve the column."""
-    if row.get(col) is None and col in RESOLVED_BY and row.get(RESOLVED_BY[col]) is not None:
+    v = views()
+    if row.get(col) is None and col in v.resolved_by and row.get(v.resolved_by[col]) is not None:
         return "n/a"
     text = _fmt(row.get(col), col, percent=True)
     std = row.get(col + "_std")
-    if isinstance(std, float) and isinstance(row.get(col), float) and col not in NO_STD:
+    if isinstance(std, float) and isinstance(row.get(col), float) and col not in v.no_spread:
         text += " ± " + _fmt(std, col, percent=True)
-    lo, hi = (row.get(c) for c in INTERVALS.get(col, ("", "")))
+    lo, hi = (row.get(c) for c in v.intervals.get(col, ("", "")))
     if isinstance(lo, float) and isinstance(hi, float):
         text += f" [{_fmt(lo, col, percent=True)}, {_fmt(hi, col, percent=True)}]"
     return text
@@ -117,18 +109,20 @@ def _cell(row: dict[str, Cell], col: str) -> str:
 def _summary_rows(table: list[dict[str, Cell]]) -> list[list[str]]:
     """Our rows, each followed by the paper's published row for the same configuration."""
     out = []
+    summary = views().summary
     for row in table:
-        out.append([_cell(row, c) for c in SUMMARY])
+        out.append([_cell(row, c) for c in summary])
         paper = PAPER_ROWS.get(str(row["defense"]))
         if paper is not None and row["eps_target"] in (PAPER_EPS, None):
             label = f"paper: {PAPER_LABELS[str(row['defense'])]}"
             out.append([label] + [_fmt(paper.get(c), c, percent=True) if c in PAPER_COLS else ""
-                                  for c in SUMMARY[1:]])
+                                  for c in summary[1:]])
     return out
 
 
 def to_markdown(table: list[dict[str, Cell]]) -> str:
-    head = [c + (" (%)" if c in FRACTIONS else "") for c in SUMMARY]
+    v = views()
+    head = [c + (" (%)" if c in v.fractions else "") for c in v.summary]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
     lines += ["| " + " | ".join(r) + " |" for r in _summary_rows(table)]
     return "\n".join(lines) + "\n"
@@ -141,8 +135,9 @@ def _tex_escape(s: str) -> str:
 
 
 def to_latex(table: list[dict[str, Cell]]) -> str:
-    head = [_tex_escape(c) + (r" (\%)" if c in FRACTIONS else "") for c in SUMMARY]
-    lines = [r"\begin{tabular}{" + "l" * 3 + "r" * (len(SUMMARY) - 3) + "}", r"\toprule",
+    v = views()
+    head = [_tex_escape(c) + (r" (\%)" if c in v.fractions else "") for c in v.summary]
+    lines = [r"\begin{tabular}{" + "l" * 3 + "r" * (len(v.summary) - 3) + "}", r"\toprule",
              " & ".join(head) + r" \\", r"\midrule"]
     for cells in _summary_rows(table):
         text = [_tex_escape(c).replace(" ± ", r" $\pm$ ") for c in cells]
@@ -166,9 +161,11 @@ def write_tables(rows: list[Row], out_dir: str | Path) -> str:
 
 def _context(row: dict[str, Cell], col: str) -> str:
     """What a status cell needs to be read: a bound's ceiling, a rate's sample size."""
-    if col in CEILINGS and row.get(CEILINGS[col]) is not None:
-        return f" (ceiling {_fmt(row[CEILINGS[col]], CEILINGS[col], percent=True)})"
-    n_col, what = SAMPLE_SIZES.get(col, ("", ""))
+    v = views()
+    ceiling = v.ceilings.get(col)
+    if ceiling is not None and row.get(ceiling) is not None:
+        return f" (ceiling {_fmt(row[ceiling], ceiling, percent=True)})"
+    n_col, what = v.sample_sizes.get(col, ("", ""))
     if row.get(n_col) is not None:
         n = row[n_col]
         return f" (n = {n:.0f} {what})" if isinstance(n, float) else f" (n = {n} {what})"
@@ -181,7 +178,8 @@ def status_line(rows: list[Row]) -> str:
     violated, ...'."""
     (row,) = build_table(rows)
     seeds = sorted({r.seed for r in rows})
-    cells = [f"{c} {_cell(row, c)}{' %' if c in FRACTIONS else ''}{_context(row, c)}" for c in STATUS
+    v = views()
+    cells = [f"{c} {_cell(row, c)}{' %' if c in v.fractions else ''}{_context(row, c)}" for c in v.status
              if row.get(c) is not None]
     return f"done {row_label(str(row['defense']), row['eps_target'])} (seed {seeds[0]}): " + ", ".join(cells)
 

@@ -13,8 +13,9 @@ from light import LIGHT_GIA
 
 import run_audit
 from attacks.audit.bounds import VERDICTS
-from core.schema import CLIPPING, COLUMNS, SOURCES
+from core.schema import CLIPPING
 from defenses import DEFENSES, TrainingPlan
+from reports.columns import views
 
 PLAN = TrainingPlan(dataset_size=100, batch_size=10, steps=10, eps=1.0, delta=1e-5)
 
@@ -83,7 +84,8 @@ def test_smoke_run_writes_config_first_and_every_table(tmp_path: Path, capsys, n
     assert cfg["profile"] == "smoke" and cfg["run"]["defenses"] == ["none"]
     with open(out / "table.csv") as fh:
         rows = list(csv.DictReader(fh))
-    assert list(rows[0])[: len(COLUMNS)] == COLUMNS
+    columns = list(views().columns)
+    assert list(rows[0])[: len(columns)] == columns
     assert rows[0]["defense"] == "none" and rows[0]["guarantee"] == "none"
     ate, naive = float(rows[0]["ate"]), float(rows[0]["ate_naive"])
     assert np.isfinite(ate) and ate > 0 and naive > 0
@@ -99,8 +101,9 @@ def test_smoke_run_writes_config_first_and_every_table(tmp_path: Path, capsys, n
     # every column's (component, metric) is produced under the schema's spelling (a producer that drifted
     # from core/schema.py would leave its column empty); only `diverged` is absent from a run that trained,
     # and the clipping columns from a defense that clips nothing (tests/test_clipping.py has them filled)
-    clipping = {col for col, src in SOURCES.items() if src[0] == CLIPPING}
-    assert clipping and {col for col, src in SOURCES.items() if src not in numbers} == {"diverged"} | clipping
+    sources = views().sources
+    clipping = {col for col, src in sources.items() if src[0] == CLIPPING}
+    assert clipping and {col for col, src in sources.items() if src not in numbers} == {"diverged"} | clipping
     phases = {m: v for (c, m), v in numbers.items() if c == "run" and m.startswith("time_")}
     assert set(phases) == {f"time_{p}_s" for p in ("bank", "utility", "mia", "gia", "tra", "audit",
                                                    "target_training")}

@@ -14,6 +14,7 @@ from core import schema
 from core.cache import Cache
 from defenses.dpsgd import DpSgd, DpSgdConfig
 from pipeline.job import clipping_measures
+from reports.columns import views
 from targets.data.synthetic import SyntheticConfig, generate
 from targets.data.windows import build_windows
 from targets.model import ModelConfig
@@ -43,7 +44,7 @@ def test_clipping_measures_weight_each_epoch_by_its_rows_and_summarize_the_bank(
     got = {m.metric: m.value for m in clipping_measures([a, b])}
     assert {m.component for m in clipping_measures([a, b])} == {schema.CLIPPING}
     # every clipping column of the table finds its number under the schema's spelling
-    assert {metric for comp, metric in schema.SOURCES.values() if comp == schema.CLIPPING} <= set(got)
+    assert {metric for comp, metric in views().sources.values() if comp == schema.CLIPPING} <= set(got)
     # model a: (100 + 150) / 400 = 0.625 of its rows clipped; model b: (50 + 150) / 400 = 0.5
     assert got["clipped_frac"] == pytest.approx(0.5625) and got["clipped_frac_sd"] == pytest.approx(0.0884, abs=1e-4)
     assert got["ratio_first"] == pytest.approx(22.0) and got["ratio_last"] == pytest.approx(6.0)

@@ -13,6 +13,7 @@ from defenses import DEFENSES, TrainingPlan, build_defense
 from defenses.base import Defense
 from pipeline.config import ATTACK_FAMILIES, gate_digest, job_key, jobs, run_digest
 from pipeline.families import FAMILIES
+from reports.columns import views
 from reports.paper import PAPER_ROWS
 
 
@@ -94,11 +95,8 @@ def test_family_results_use_schema_components() -> None:
     assert schema.gia_component("adaptive", "early", 4) == "gia.adaptive.early.b4"
     assert all(src[0] in fixed | {schema.UTILITY, schema.UTILITY_NAIVE, schema.UTILITY_BANK, schema.CLIPPING,
                                   schema.GUARANTEE, schema.RUN}
-               for src in schema.SOURCES.values())
-    assert set(schema.GATED) <= set(schema.COLUMNS) and set(schema.VERDICT_COLUMNS) <= set(schema.COLUMNS)
-    # every list of column names the reports use names real columns (a renamed column would drop silently)
-    named = [*schema.SUMMARY, *schema.NO_STD, *schema.STATUS, *schema.FRACTIONS, *schema.RESOLVED_BY,
-             *schema.RESOLVED_BY.values(), *schema.INTERVALS, *(c for pair in schema.INTERVALS.values() for c in pair),
-             *(c for row in PAPER_ROWS.values() for c in row)]
-    assert set(named) <= set(schema.COLUMNS), sorted(set(named) - set(schema.COLUMNS))
-    assert set(schema.SOURCES) | set(schema.KEYS) | {"seeds"} == set(schema.COLUMNS)
+               for src in views().sources.values())
+    # the catalogue checks its own partners (tests/test_columns.py); the paper's columns are named apart
+    named = {c for row in PAPER_ROWS.values() for c in row}
+    assert named <= set(views().columns), sorted(named - set(views().columns))
+    assert set(views().sources) | set(views().keys) | {"seeds"} == set(views().columns)

@@ -12,8 +12,9 @@ import pytest
 from core.arrays import load_arrays, save_arrays
 from core.errors import InputError
 from core.results import Row, read_rows
-from reports.check import DEFAULT_TOLERANCE, PROVEN, check, make_baseline, read_baseline, write_baseline
-from reports.table import COLUMNS, _context, build_table, status_line, to_csv, to_latex, to_markdown, write_tables
+from reports.check import PROVEN, check, make_baseline, read_baseline, write_baseline
+from reports.columns import views
+from reports.table import _context, build_table, status_line, to_csv, to_latex, to_markdown, write_tables
 
 GOLDEN = Path(__file__).parent / "golden"
 
@@ -40,7 +41,7 @@ def test_csv_has_the_design_columns_in_order_and_fractions_in_unit_interval() ->
                 "gia_similarity", "gia_success", "gia_success_lo", "gia_success_hi", "gia_n", "tra_success",
                 "tra_success_lo", "tra_success_hi", "tra_advantage", "tra_advantage_lo", "tra_advantage_hi", "tra_n",
                 "tra_p", "ate", "ate_sd", "ate_euclid", "rte", "vel_rmse", "seeds", "wall_s"]
-    assert header[:len(required)] == required == COLUMNS[:len(required)]
+    assert header[:len(required)] == required == list(views().columns)[:len(required)]
     table = build_table(golden_rows())
     for row in table:
         for col in ("mia_success", "tra_success", "gia_success", "mia_tpr_1pct"):
@@ -110,7 +111,7 @@ def test_check_passes_on_the_baselines_own_run() -> None:
 
 def test_check_fails_when_an_attack_gets_stronger_than_the_tolerance() -> None:
     base = _baseline()
-    tol = DEFAULT_TOLERANCE["mia_auc"]
+    tol = views().default_tolerance["mia_auc"]
     slightly = _doctor(golden_rows(), "gani", "mia.best", "auc", 0.54 + 0.5 * tol)
     assert check(build_table(slightly), base).passed
     stronger = _doctor(golden_rows(), "gani", "mia.best", "auc", 0.54 + 1.5 * tol)
@@ -144,8 +145,8 @@ def test_baseline_tolerance_grows_with_the_seed_spread() -> None:
     base = _baseline()
     dpsgd = [r for r in base["rows"] if r["defense"] == "dpsgd"][0]["metrics"]
     spread = 3 * abs(0.67 - 0.31) / np.sqrt(2)
-    assert dpsgd["eps_lb_step"]["tolerance"] == pytest.approx(max(DEFAULT_TOLERANCE["eps_lb_step"], spread))
-    assert dpsgd["mia_auc"]["tolerance"] == pytest.approx(DEFAULT_TOLERANCE["mia_auc"])  # spread 0.04 < floor
+    assert dpsgd["eps_lb_step"]["tolerance"] == pytest.approx(max(views().default_tolerance["eps_lb_step"], spread))
+    assert dpsgd["mia_auc"]["tolerance"] == pytest.approx(views().default_tolerance["mia_auc"])  # spread 0.04 < floor
     gani = [r for r in base["rows"] if r["defense"] == "gani"][0]["metrics"]
     assert "tra_success" not in gani  # not measured: nothing to hold the run to
 
