@@ -14,9 +14,10 @@ LaTeX. A row of several seeds holds each number's mean, and `table.csv` adds a `
 (the sample sd across seeds); the summary cells read `mean ± sd`, then `[lo, hi]` for a column with a
 95 % interval (except for settings, ceilings and counts, which show no spread). An empty cell (`--` in
 Markdown and LaTeX) means the attack or audit did not run for the row: nothing is filled with a guess;
-`n/a` means measured, but the sample cannot resolve the column. After each of our rows, the ConvXformer
-paper's published row for the same configuration is printed in italics (`reports/paper.py`). Every
-number of every row, and many more, is in the run's `results.jsonl` under its (component, metric).
+`n/a` means measured, but the sample cannot resolve the column. In table.md and table.tex, a row at
+eps = 1 (or `none`) of a defense the ConvXformer paper measured is followed by the paper's published
+row, `paper: ...` (in italics in LaTeX; `reports/paper.py`). Every number of every row, and many more,
+is in the run's `results.jsonl` under its (component, metric).
 """
 
 DETAILS = """\
