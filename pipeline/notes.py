@@ -1,6 +1,6 @@
 """The kept run folders under results/, read as data, and every text generated from them: each
-folder's NOTES.md, the index results/README.md, and the generated blocks of README.md and docs/
-(docs/results.md).
+folder's NOTES.md, the index results/README.md, the generated blocks of README.md and docs/, and
+docs/columns.md from the column catalogue (docs/results.md).
 
 `render_all` returns {path: text} and writes nothing; the CLI's `--write-notes` writes it, and
 tests/test_notes.py checks that the committed files equal it. Whether a folder is *current* is
@@ -17,6 +17,7 @@ from typing import Any
 from core.errors import InputError
 from core.results import read_rows
 from defenses import BUILTIN
+from reports.columns import glossary_markdown
 from reports.notes import KeptFolder, block_specs, folder_notes, index_markdown, replace_blocks, rows_block
 from reports.table import build_table
 
@@ -104,6 +105,7 @@ def render_all(repo: Path, resolve: Resolve) -> dict[Path, str]:
     """Every generated text of the repository at `repo`: {path: text}."""
     folders = [read_folder(repo, f, resolve) for f in find_folders(repo)]
     out: dict[Path, str] = {repo / f.path / "NOTES.md": folder_notes(f) for f in folders}
+    out[repo / "docs" / "columns.md"] = glossary_markdown()  # the column catalogue's glossary
     if folders:
         out[repo / RESULTS / "README.md"] = index_markdown(folders, RESULTS)
     for doc in DOCS_WITH_BLOCKS:

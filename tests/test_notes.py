@@ -63,7 +63,7 @@ def test_every_generated_file_is_current() -> None:
 def _copy_repo_texts(tmp_path: Path) -> Path:
     shutil.copytree(ROOT / "results", tmp_path / "results")
     (tmp_path / "docs").mkdir()
-    for doc in ("README.md", "docs/findings.md"):
+    for doc in ("README.md", "docs/findings.md", "docs/columns.md"):
         shutil.copy(ROOT / doc, tmp_path / doc)
     return tmp_path
 
