@@ -39,7 +39,7 @@ from core.device import device_kind
 from core.errors import TrainingDiverged
 from core.results import Measure
 from core.seeds import derive
-from defenses import Defense, TrainingPlan, build_defense, file_digest, load_plugins
+from defenses import Defense, DefenseSpec, TrainingPlan
 from targets.data.splits import Splits
 from targets.data.windows import WindowSet
 from targets.grads import per_example_loss
@@ -64,19 +64,19 @@ class BankConfig(Config):
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class Recipe:
-    """Everything a worker needs to train model i (picklable: no lambdas)."""
+    """Everything a worker needs to train model i (picklable: no lambdas; the defense is a spec that
+    a fresh worker rebuilds, importing a plug-in's file itself)."""
 
     model_cfg: ModelConfig
     train_cfg: TrainConfig
-    defense: str
-    defense_settings: dict[str, Any]
+    defense: DefenseSpec
     eps: float | None
     delta: float
     seed: int
-    plugins: tuple[str, ...] = ()  # plug-in files a worker process must load to know the defense
     device: str = "cpu"  # where the models train and predict (core/device.py)
 
     def __post_init__(self) -> None:  # not a Config (nothing reads it from JSON), but as strict
+        require(isinstance(self.defense, DefenseSpec), self, "defense", self.defense, "must be a DefenseSpec")
         require(self.eps is None or (math.isfinite(self.eps) and self.eps > 0), self, "eps", self.eps,
                 "must be a positive number, or None for no privacy claim")
         require(0 < self.delta < 1, self, "delta", self.delta, "must be in (0, 1)")
@@ -84,18 +84,13 @@ class Recipe:
                 "must be an integer >= 0")
 
     def key(self) -> str:
-        payload = {"model": self.model_cfg.to_dict(), "train": self.train_cfg.to_dict(),
-                   "defense": self.defense, "settings": self.defense_settings, "eps": self.eps,
-                   "delta": self.delta, "seed": self.seed}
-        if self.device != "cpu":  # CPU keys stay those of runs before the device existed
-            payload["device"] = device_kind(self.device)
-        if self.plugins:  # the plug-ins' content, so an edited file never reuses stale results
-            payload["plugins"] = sorted(file_digest(p) for p in self.plugins)
-        return content_key(payload)
+        return content_key({"model": self.model_cfg.to_dict(), "train": self.train_cfg.to_dict(),
+                            "defense": self.defense.key(), "eps": self.eps, "delta": self.delta, "seed": self.seed,
+                            "device": device_kind(self.device)})
 
     def build_defense(self, plan: TrainingPlan) -> Defense:
         """A fresh defense object of this recipe, calibrated to `plan` (the one way attacks make one)."""
-        return build_defense(self.defense, self.defense_settings, plan)
+        return self.defense.build(plan)
 
 
 def model_seed(seed: int, i: int) -> int:
@@ -124,7 +119,6 @@ def _train_task(context: tuple, i: int) -> TrainingDiverged | None:
     """A backend task: train (and cache) model i; the parent loads it from the cache. A divergence is
     returned, not raised, so that the other models still finish and the bank reports them all."""
     recipe, windows, splits, val_idx, root = context
-    load_plugins(list(recipe.plugins))  # a fresh worker starts with the built-in defenses only
     try:
         _train_one(recipe, windows, splits, val_idx, i, Cache(root))
     except TrainingDiverged as exc:
@@ -158,7 +152,7 @@ def train_bank(recipe: Recipe, windows: WindowSet, splits: Splits, val_idx: np.n
         missing = [i for i in range(k) if have[i] is None]
         if missing:  # on one thread each, in this process only if it runs on one (runs_inline)
             done = backend.map(_train_task, (recipe, windows, splits, val_idx, str(work_cache.root)), missing,
-                               workers=cfg.workers, desc=f"models [{recipe.defense}]")
+                               workers=cfg.workers, desc=f"models [{recipe.defense.name}]")
             failed = [e for e in done if e is not None]  # in model order
             if failed:
                 raise bank_diverged(failed, k)

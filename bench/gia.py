@@ -26,7 +26,7 @@ from attacks.gia.base import observe  # noqa: E402
 from attacks.gia.invertgrad import InvertGrad, InvertGradConfig  # noqa: E402
 from attacks.gia.run import _pack, _run_jobs  # noqa: E402
 from core.tuning import tune_process  # noqa: E402
-from defenses import build_defense  # noqa: E402
+from defenses import DefenseSpec, build_defense  # noqa: E402
 from defenses.base import TrainingPlan  # noqa: E402
 from targets.model import ModelConfig, build_model  # noqa: E402
 
@@ -98,7 +98,7 @@ def main() -> int:
     half = args.problems // 2
     jobs = [("invertgrad", settings, _pack(part), list(range(len(part)))) for part in (obs[:half], obs[half:])]
     t0 = time.perf_counter()
-    _run_jobs(jobs, 2, False)
+    _run_jobs(jobs, 2, DefenseSpec.builtin("none"))
     workers = (time.perf_counter() - t0) / (args.problems * args.steps)
     res = {"problems": args.problems, "steps": args.steps, "sequential_ms": 1e3 * seq, "stacked_ms": 1e3 * stacked,
            "stacked_2_workers_ms": 1e3 * workers, "ratio_stacked": stacked / seq, "ratio_workers": workers / seq}

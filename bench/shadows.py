@@ -60,8 +60,8 @@ def main() -> int:
     windows = build_windows(load_recordings(cfg.data, seed=0), stride=cfg.data.stride)
     splits = make_splits(windows.recordings, n_models=args.k, cfg=cfg.split, rng=np_rng(0, "splits"))
     val_idx = windows.windows_of(splits.val)[:: 10]
-    recipe = Recipe(model_cfg=cfg.model, train_cfg=cfg.train, defense=args.defense,
-                    defense_settings=cfg.defense_settings.get(args.defense, {}), eps=1.0, delta=1e-5, seed=0)
+    recipe = Recipe(model_cfg=cfg.model, train_cfg=cfg.train, defense=cfg.defense_spec(args.defense), eps=1.0,
+                    delta=1e-5, seed=0)
     one_split = make_splits(windows.recordings, n_models=2, cfg=cfg.split, rng=np_rng(0, "splits"))
 
     def one_model_s() -> float:

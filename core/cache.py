@@ -8,7 +8,11 @@ The code is part of every entry's identity too: the file name is the key togethe
 the source files that compute that kind of entry (`CODE_OF_KIND`), so a harness that was edited or
 upgraded recomputes instead of returning numbers its old code computed. A trained model depends on
 the training code only, so editing an attack keeps the banks; editing the training loop, a defense
-or `core` retrains them. Plug-in files are in the keys already (`attacks.bank.Recipe.key`).
+or `core` retrains them. Plug-in files are in the keys already (`defenses.DefenseSpec.key`).
+
+The layout of the keys is versioned: `CACHE_FORMAT` leads every file name (`v<format>-<digest>`) and
+is hashed into the digest. A change to what a key contains raises it, so the entries of an older
+layout are simply misses; no key builder keeps a branch to reproduce an older key.
 """
 from __future__ import annotations
 
@@ -29,6 +33,8 @@ log = logging.getLogger(__name__)
 SOURCE_ROOT = Path(__file__).resolve().parents[1]  # the folder holding this repository's packages
 COMPUTING = ("core", "targets", "defenses", "attacks", "pipeline")  # reports/ and the CLI compute nothing cached
 CODE_OF_KIND = {"model": ("core", "targets", "defenses")}  # every other kind: COMPUTING
+# the layout of cache keys; 2: device kind, plug-in digests and every TrainingPlan field always in the key
+CACHE_FORMAT = 2
 
 
 def content_key(payload: Any) -> str:
@@ -47,9 +53,9 @@ def code_digest(root: Path, packages: Sequence[str]) -> str:
 
 
 class Cache:
-    """Files under `root/<kind>/<name>.<ext>`, the name being the key and the digest of the code
-    that computes that kind (`code_root`'s packages, this repository's by default); a `None` root
-    disables caching (always a miss)."""
+    """Files under `root/<kind>/v<CACHE_FORMAT>-<digest>.<ext>`, the digest being that of the format,
+    the key and the code that computes that kind (`code_root`'s packages, this repository's by
+    default); a `None` root disables caching (always a miss)."""
 
     def __init__(self, root: str | Path | None, *, code_root: Path = SOURCE_ROOT) -> None:
         self.root = Path(root).expanduser().absolute() if root is not None else None  # the same for every worker
@@ -65,7 +71,7 @@ class Cache:
             return None
         if kind not in self._code:
             self._code[kind] = code_digest(self.code_root, CODE_OF_KIND.get(kind, COMPUTING))
-        return self.root / kind / f"{content_key([key, self._code[kind]])}.{ext}"
+        return self.root / kind / f"v{CACHE_FORMAT}-{content_key([CACHE_FORMAT, key, self._code[kind]])}.{ext}"
 
     def load_state(self, kind: str, key: str) -> dict[str, torch.Tensor] | None:
         path = self._path(kind, key, "pt")

@@ -2,7 +2,11 @@
 
 Every component owns a config class deriving from `Config`; `__post_init__` runs `validate()` so
 that no invalid config object can exist. `from_dict` refuses unknown keys (naming them) so that a
-typo fails before any training starts. `with_overrides` implements `--set key.sub=value`.
+typo fails before any training starts, and a key the class renamed (`RENAMED`, old -> new) with one
+line naming the new one; `renamed_keys` rewrites old keys in saved data that must still be read (a
+kept run folder). `with_overrides` implements `--set key.sub=value`. A field marked `derived(...)`
+is not configuration but a value the config computes from its other fields (it is never
+serialised, never read from JSON and never compared).
 """
 from __future__ import annotations
 
@@ -11,7 +15,8 @@ import dataclasses
 import json
 import types
 import typing
-from typing import Any, TypeVar
+from collections.abc import Mapping
+from typing import Any, ClassVar, TypeVar
 
 from core.errors import ConfigError
 
@@ -25,9 +30,29 @@ def require(ok: bool, cls_or_obj: object, field: str, value: object, why: str) -
         raise ConfigError(f"{name}.{field}={value!r}: {why}")
 
 
+DERIVED = "derived"  # dataclass field metadata key of a derived field
+
+
+def derived(default: Any = None) -> Any:
+    """A field computed from the config's other fields (set in `__post_init__`): not part of the
+    JSON form, not compared, but kept by `dataclasses.replace`."""
+    return dataclasses.field(default=default, compare=False, repr=False, metadata={DERIVED: True})
+
+
+def config_fields(cls_or_obj: Any) -> list[dataclasses.Field]:
+    """The fields that are configuration: init fields that are not derived."""
+    return [f for f in dataclasses.fields(cls_or_obj) if f.init and not f.metadata.get(DERIVED)]
+
+
+def renamed_message(cls: type[Config], key: str) -> str:
+    return f"{cls.__name__}.{key}: renamed; use {cls.RENAMED[key]}"
+
+
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class Config:
     """Base class: subclasses are `@dataclasses.dataclass(frozen=True, kw_only=True)`."""
+
+    RENAMED: ClassVar[Mapping[str, str]] = {}  # an old key -> the field that replaced it
 
     def __post_init__(self) -> None:
         self.validate()
@@ -38,7 +63,7 @@ class Config:
     # -- serialisation -------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {}
-        for f in dataclasses.fields(self):
+        for f in config_fields(self):
             v = getattr(self, f.name)
             out[f.name] = v.to_dict() if isinstance(v, Config) else _plain(v)
         return out
@@ -51,7 +76,10 @@ class Config:
         if not isinstance(data, dict):
             raise ConfigError(f"{cls.__name__}: expected a JSON object, got {type(data).__name__}")
         hints = typing.get_type_hints(cls)
-        names = {f.name for f in dataclasses.fields(cls) if f.init}
+        names = {f.name for f in config_fields(cls)}
+        renamed = sorted(set(data) & set(cls.RENAMED))
+        if renamed:
+            raise ConfigError("; ".join(renamed_message(cls, k) for k in renamed))
         unknown = sorted(set(data) - names)
         if unknown:
             raise ConfigError(f"{cls.__name__}: unknown key(s) {unknown}; known keys: {sorted(names)}")
@@ -83,7 +111,9 @@ class Config:
             parts = key.strip().split(".")
             for i, p in enumerate(parts):
                 strict = isinstance(tp, type) and issubclass(tp, Config)
-                if strict and p not in (known := {f.name for f in dataclasses.fields(tp) if f.init}):
+                if strict and p in tp.RENAMED:
+                    raise ConfigError(f"--set {key}: {renamed_message(tp, p)}")
+                if strict and p not in (known := {f.name for f in config_fields(tp)}):
                     raise ConfigError(f"--set {key}: unknown key {p!r}; known: {sorted(known)}")
                 if i == len(parts) - 1:
                     node[p] = value
@@ -93,6 +123,26 @@ class Config:
                 if not isinstance(node, dict):
                     raise ConfigError(f"--set {key}: {p!r} is not a config section")
         return data
+
+    @classmethod
+    def renamed_keys(cls, data: Any) -> tuple[Any, list[str]]:
+        """Saved `data` (the JSON form of a `cls`, as an older version wrote it) with the keys this
+        class and its nested config sections renamed (`RENAMED`) under their new names, and one note
+        per key moved. A key given under both names is left for `from_dict` to refuse."""
+        if not isinstance(data, dict):
+            return data, []
+        out, notes = dict(data), []
+        for old, new in cls.RENAMED.items():
+            if old in out and new not in out:
+                out[new] = out.pop(old)
+                notes.append(f"{cls.__name__}.{old} -> {new}")
+        hints = typing.get_type_hints(cls)
+        for f in config_fields(cls):
+            tp = hints[f.name]
+            if f.name in out and isinstance(tp, type) and issubclass(tp, Config):
+                out[f.name], inner = tp.renamed_keys(out[f.name])
+                notes += inner
+        return out, notes
 
     def digest(self) -> str:
         """Short content hash of the config, for run folder names and cache keys."""

@@ -58,13 +58,16 @@ from defenses.gaussian import (
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class AdaClipConfig(Config):
-    """clip_norm: C, the norm bound of the transformed per-sample gradient (paper: 1).
+    """max_grad_norm: C, the norm bound of the transformed per-sample gradient (paper: 1; the name C
+    has in every defense; `clip_norm` before).
     beta1/beta2: EMA rates of the mean and variance estimates; h1/h2: clamp of the variance;
     max_scale: upper bound on the scale b (None: uncapped, the paper's rule).
     accountant, noise_multiplier, sampler: as in DpSgdConfig.
     """
 
-    clip_norm: float = 1.0
+    RENAMED = {"clip_norm": "max_grad_norm"}
+
+    max_grad_norm: float = 1.0
     beta1: float = 0.9
     beta2: float = 0.99
     h1: float = 1e-12
@@ -75,7 +78,7 @@ class AdaClipConfig(Config):
     sampler: str = "poisson"
 
     def validate(self) -> None:
-        require(self.clip_norm > 0, self, "clip_norm", self.clip_norm, "must be > 0")
+        require(self.max_grad_norm > 0, self, "max_grad_norm", self.max_grad_norm, "must be > 0")
         require(0 <= self.beta1 < 1, self, "beta1", self.beta1, "must be in [0, 1)")
         require(0 <= self.beta2 < 1, self, "beta2", self.beta2, "must be in [0, 1)")
         require(self.h1 > 0, self, "h1", self.h1, "must be > 0 (b must stay positive)")
@@ -99,7 +102,7 @@ class AdaClip(PoissonGaussianDefense):
         self._scratch: torch.Tensor | None = None  # work buffer, not state
 
     def clip_norm(self) -> float | None:
-        return float(self.config.clip_norm)
+        return float(self.config.max_grad_norm)
 
     def _init_estimates(self, grads: Grads) -> None:
         d = sum(g.shape[1:].numel() for g in grads.values())  # coordinates of the whole model
@@ -120,12 +123,12 @@ class AdaClip(PoissonGaussianDefense):
             )
         m, b = self.mean, self.scale
         norms = self._transformed_norms(grads, batch)  # (B,)
-        self._clip_ratios = norms / cfg.clip_norm
-        factors = clip_factors(norms, cfg.clip_norm)  # (B,)
+        self._clip_ratios = norms / cfg.max_grad_norm
+        factors = clip_factors(norms, cfg.max_grad_norm)  # (B,)
         # sum_i f_i (g_i - m) / b = (sum_i f_i g_i - m sum_i f_i) / b, without a (B, d) copy of w
         f_sum = factors.sum()
         w_sum = {p: (s - f_sum * m[p]) / b[p] for p, s in weighted_sum(grads, factors).items()}
-        noised = add_noise(w_sum, self.sigma * cfg.clip_norm, generator)
+        noised = add_noise(w_sum, self.sigma * cfg.max_grad_norm, generator)
         n_exp = self.plan.batch_size
         released = {name: self.scale[name] * noised[name] / n_exp + self.mean[name] for name in grads}
         self._update_estimates(released)
@@ -149,13 +152,13 @@ class AdaClip(PoissonGaussianDefense):
         batch = per_sample_batch(grads, self.name)
         if not self.mean:
             self._init_estimates(grads)
-        factors = clip_factors(self._transformed_norms(grads, batch), cfg.clip_norm)  # (B,)
+        factors = clip_factors(self._transformed_norms(grads, batch), cfg.max_grad_norm)  # (B,)
         column = flat_per_sample(grads[param], batch)[:, index]  # (B, d_p) -> (B,)
         m_j = float(self.mean[param].reshape(-1)[index])  # shape -> (d_p,)
         b_j = float(self.scale[param].reshape(-1)[index])  # shape -> (d_p,)
         w_j = float((factors.to(column.dtype) * (column - m_j)).sum()) / b_j
         b_exp = self.plan.batch_size
-        return gaussian_draws(b_j * w_j / b_exp + m_j, b_j * self.sigma * cfg.clip_norm / b_exp, n, generator)
+        return gaussian_draws(b_j * w_j / b_exp + m_j, b_j * self.sigma * cfg.max_grad_norm / b_exp, n, generator)
 
     def _transformed_norms(self, grads: Grads, batch: int) -> torch.Tensor:
         """||(g_i - m) / b|| over all tensors jointly: (B,). One reused scratch buffer, because fresh
@@ -174,7 +177,7 @@ class AdaClip(PoissonGaussianDefense):
     def _update_estimates(self, released: Grads) -> None:
         """Update m, s, b from the released (noised) gradient only: post-processing."""
         cfg = self.config
-        noise_sd = self.sigma * cfg.clip_norm / self.plan.batch_size  # std of W / B_exp per coordinate
+        noise_sd = self.sigma * cfg.max_grad_norm / self.plan.batch_size  # std of W / B_exp per coordinate
         new_mean, new_var = {}, {}
         for name, r in released.items():
             m_old, b = self.mean[name], self.scale[name]

@@ -99,13 +99,6 @@ class TrainingPlan(Config):
     def sample_rate(self) -> float:
         return self.batch_size / self.dataset_size
 
-    def to_dict(self) -> dict[str, Any]:
-        # A window plan serialises as it did before `unit` existed, so cached models keep their keys.
-        out = super().to_dict()
-        if out["unit"] == "window":
-            del out["unit"]
-        return out
-
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class UnitSampling(Config):

@@ -38,9 +38,8 @@ GUARANTEE_FIELDS = ("kind", "epsilon", "delta", "privacy_unit", "accountant", "s
 
 
 def recipe_of(cfg: AuditConfig, name: str, eps: float | None, seed: int) -> Recipe:
-    return Recipe(model_cfg=cfg.model, train_cfg=cfg.train, defense=name,
-                  defense_settings=cfg.defense_config(name).to_dict(), eps=eps, delta=cfg.run.delta, seed=seed,
-                  plugins=cfg.run.plugins, device=cfg.run.device)
+    return Recipe(model_cfg=cfg.model, train_cfg=cfg.train, defense=cfg.defense_spec(name), eps=eps,
+                  delta=cfg.run.delta, seed=seed, device=cfg.run.device)
 
 
 def job_splits(cfg: AuditConfig, windows: WindowSet, seed: int) -> Splits:

@@ -4,8 +4,10 @@
 runs every (defense, eps) job for every seed; `start_run_dir` writes config.json before any work,
 `write_results` the rows and plot arrays after it, `read_run` reads a finished folder back,
 `merge_runs` several of the same settings as one, and `finish` writes the tables, plots and baseline
-and applies the gate (docs/architecture.md section 3). Nothing here prints: the CLI (run_audit.py)
-does.
+and applies the gate (docs/architecture.md section 3). A kept folder's config.json may be of an older
+version: `read_run` reads it through `pipeline.config.migrate_saved`, and `folder_matches_today`
+says whether its settings are still those of today's profile. Nothing here prints: the CLI
+(run_audit.py) does.
 """
 from __future__ import annotations
 
@@ -21,11 +23,11 @@ from core.arrays import load_arrays, save_arrays
 from core.backends import BACKENDS, build_backend
 from core.cache import Cache
 from core.device import resolve_device
-from core.errors import InputError
+from core.errors import ConfigError, InputError
 from core.io import atomic_write_text
 from core.results import Row, read_rows, write_rows
-from defenses import BUILTIN, load_plugins
-from pipeline.config import AuditConfig, from_dict, gate_digest, jobs, load_profile, run_digest
+from defenses import BUILTIN
+from pipeline.config import AuditConfig, from_dict, gate_digest, jobs, load_profile, migrate_saved, run_digest
 from pipeline.job import job_splits, run_job
 from reports.check import CheckResult, check, make_baseline, read_baseline, write_baseline
 from reports.plots import write_plots
@@ -68,8 +70,7 @@ def start_run_dir(cfg: AuditConfig, out: Path) -> None:
 
 def _job_task(context: tuple, job: tuple[str, float | None, int]) -> tuple[list[Row], dict[str, Any]]:
     """A backend task: one (defense, eps, seed) job; its bank and attack jobs are tasks of the same backend."""
-    cfg, windows, root, backend = context
-    load_plugins(list(cfg.run.plugins))  # a fresh worker knows the built-in defenses only
+    cfg, windows, root, backend = context  # cfg's catalog re-imports the run's plug-ins here (digests checked)
     name, eps, seed = job
     return run_job(cfg, name, eps, seed, windows, cache=Cache(root), backend=backend)
 
@@ -114,7 +115,7 @@ def write_results(out: Path, rows: list[Row], arrays: Arrays) -> None:
 def read_run(run_dir: Path) -> tuple[AuditConfig, list[Row], Arrays]:
     """A finished run folder's config, rows and plot arrays (for --report-only)."""
     try:
-        cfg = from_dict(json.loads((run_dir / "config.json").read_text(encoding="utf-8")))
+        cfg = read_config(run_dir)
         rows = read_rows(run_dir / "results.jsonl")
     except FileNotFoundError as exc:
         raise InputError(f"--report-only {run_dir}: {Path(exc.filename).name} missing; "
@@ -123,6 +124,53 @@ def read_run(run_dir: Path) -> tuple[AuditConfig, list[Row], Arrays]:
         raise InputError(f"--report-only {run_dir}: malformed config.json or results.jsonl ({exc})") from exc
     arrays = load_arrays(run_dir / "arrays.pt") if (run_dir / "arrays.pt").exists() else {}
     return cfg, rows, arrays
+
+
+def read_config(run_dir: Path) -> AuditConfig:
+    """A run folder's config.json, also as an older version wrote it (`migrate_saved`); ConfigError
+    naming the folder and why when this version cannot read it."""
+    data = json.loads((run_dir / "config.json").read_text(encoding="utf-8"))
+    try:
+        data, notes = migrate_saved(data)
+        for note in notes:
+            log.info("%s/config.json: read as today's config: %s", run_dir, note)
+        return from_dict(data)
+    except ConfigError as exc:
+        raise ConfigError(f"--report-only {run_dir}: its config.json cannot be read by this version ({exc})") from exc
+
+
+def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
+    """Nested dicts as {dotted key: leaf}; lists are leaves."""
+    if not isinstance(d, dict) or (prefix and not d):
+        return {prefix: d}
+    return {k: v for key, sub in d.items() for k, v in _flat(sub, f"{prefix}.{key}" if prefix else key).items()}
+
+
+def _what_computes(cfg: AuditConfig) -> dict[str, Any]:
+    """Everything in a config that determines its jobs' numbers, flattened: not the backend, not the
+    profile's name, not which defenses and eps it covers; each covered defense's complete settings."""
+    d = cfg.to_dict()
+    d.pop("profile")
+    d.pop("compute")
+    d["run"] = {k: v for k, v in d["run"].items() if k not in ("defenses", "eps")}
+    d["defense_settings"] = {name: cfg.defense_spec(name).settings for name in cfg.run.defenses}
+    return _flat(d)
+
+
+def folder_matches_today(folder: Path) -> tuple[bool, list[str]]:
+    """Whether a finished run folder's settings are those of today's profile (the one it names, for
+    the same defenses and eps), and the dotted config keys that differ. InputError when the folder
+    or its profile cannot be read."""
+    cfg = read_config(Path(folder))
+    data = load_profile(cfg.profile)
+    data["run"] = {**data.get("run", {}), "defenses": list(cfg.run.defenses), "eps": list(cfg.run.eps)}
+    today = from_dict(data)
+    then, now = _what_computes(cfg), _what_computes(today)
+    differ = sorted(k for k in then.keys() | now.keys() if then.get(k, _MISSING) != now.get(k, _MISSING))
+    return not differ, differ
+
+
+_MISSING = object()
 
 
 def _settings(cfg: AuditConfig) -> dict[str, Any]:

@@ -202,7 +202,7 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
     probe: extra gradient examples in the training set, and a record of every release (StepProbe).
     device: where the model, its gradients and the defense's noise live. Batches, augmentation and
     DropPath draws stay on the CPU generator, so every device sees the same data; the noise comes
-    from a generator on the device. A non-CPU device is part of the cache key.
+    from a generator on the device. The device kind is part of the cache key.
     """
     n_extra = probe.n_examples if probe is not None else 0
     plan, defense, units = _planned(train_cfg, windows, train_idx, defense_factory, eps, delta, n_extra)
@@ -215,9 +215,8 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
         "model": model_cfg.to_dict(), "train": train_cfg.to_dict(), "defense": defense.name,
         "defense_cfg": defense.config.to_dict(), "plan": plan.to_dict(), "data": windows.digest,
         "members": content_key(np.sort(train_idx).tolist()), "seed": seed,
-        **({"plugin": code} if (code := plugin_digest(type(defense))) else {}),
-        **({"probe": probe.key()} if probe is not None else {}),
-        **({"device": device_kind(device)} if device != "cpu" else {}),
+        "plugin": plugin_digest(type(defense)), "probe": probe.key() if probe is not None else None,
+        "device": device_kind(device),
     })
     cached = cache.load_state("model", key)
     if cached is not None:

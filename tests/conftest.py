@@ -3,16 +3,12 @@ from __future__ import annotations
 
 import pytest
 
-import defenses
-from defenses import DEFENSES
+from defenses import BUILTIN, DEFENSES
 
 
 @pytest.fixture
 def builtin_registry():
-    """The test starts from the built-in defense registry and leaves it so (plug-ins add to it)."""
-    saved, files = dict(DEFENSES), dict(defenses._PLUGIN_FILES)
+    """The test leaves the built-in defense registry as it was: plug-ins live in a run's Catalog,
+    never in `DEFENSES` (read-only)."""
     yield
-    DEFENSES.clear()
-    DEFENSES.update(saved)
-    defenses._PLUGIN_FILES.clear()
-    defenses._PLUGIN_FILES.update(files)
+    assert tuple(DEFENSES) == BUILTIN

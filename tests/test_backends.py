@@ -17,6 +17,7 @@ from attacks.bank import Recipe
 from core.backends import BACKENDS, BackendConfig, build_backend
 from core.device import DeviceError, resolve_device, valid_spec
 from core.errors import ConfigError, TrainingDiverged
+from defenses import DefenseSpec
 from pipeline.config import AuditConfig, RunConfig, job_key
 from targets.model import ModelConfig
 from targets.train import TrainConfig
@@ -167,7 +168,7 @@ def test_cpu_keeps_the_keys_and_another_device_changes_them() -> None:
     # where jobs run is not what they compute
     on_ray = AuditConfig(compute=BackendConfig(backend="ray", ray_address="auto"))
     assert job_key(on_ray, "dpsgd", 1.0, 0) == job_key(cfg, "dpsgd", 1.0, 0)
-    recipe = Recipe(model_cfg=ModelConfig(), train_cfg=TrainConfig(), defense="dpsgd", defense_settings={},
+    recipe = Recipe(model_cfg=ModelConfig(), train_cfg=TrainConfig(), defense=DefenseSpec.builtin("dpsgd"),
                     eps=1.0, delta=1e-5, seed=0)
     assert recipe.key() == Recipe(**{**recipe.__dict__, "device": "cpu"}).key()
     assert recipe.key() != Recipe(**{**recipe.__dict__, "device": "cuda:0"}).key()

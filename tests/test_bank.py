@@ -11,6 +11,7 @@ from attacks.bank import BankConfig, Recipe, compute_signals, train_bank
 from core.cache import Cache
 from core.config import ConfigError
 from core.seeds import np_rng
+from defenses import DefenseSpec
 from targets.data.splits import SplitConfig, make_splits
 from targets.data.synthetic import SyntheticConfig, generate
 from targets.data.windows import build_windows
@@ -27,7 +28,7 @@ def setup():
     splits = make_splits(windows.recordings, n_models=3, cfg=SplitConfig(heldout_frac=0.34, val_frac=0.5),
                          rng=np_rng(0, "splits"))
     recipe = Recipe(model_cfg=ModelConfig(variant="pico"), train_cfg=TrainConfig(epochs=1, batch_size=16),
-                    defense="dpsgd", defense_settings={}, eps=1.0, delta=1e-5, seed=3)
+                    defense=DefenseSpec.builtin("dpsgd"), eps=1.0, delta=1e-5, seed=3)
     return windows, splits, recipe, windows.windows_of(splits.val)
 
 
@@ -124,7 +125,7 @@ def test_bank_config_names_bad_values() -> None:
 @pytest.mark.parametrize("field,bad", [("eps", 0.0), ("eps", float("nan")), ("delta", 1.0), ("seed", -1),
                                        ("seed", 1.5)])
 def test_a_recipe_names_a_bad_value(field, bad) -> None:
-    good = dict(model_cfg=ModelConfig(), train_cfg=TrainConfig(), defense="dpsgd", defense_settings={},
+    good = dict(model_cfg=ModelConfig(), train_cfg=TrainConfig(), defense=DefenseSpec.builtin("dpsgd"),
                 eps=1.0, delta=1e-5, seed=0)
     assert Recipe(**good).seed == 0 and Recipe(**{**good, "eps": None, "seed": np.int64(3)}).seed == 3
     with pytest.raises(ConfigError, match=f"Recipe.{field}="):

@@ -9,6 +9,7 @@ from attacks.audit.blackbox import black_box_one_run, random_velocities, with_ca
 from attacks.audit.run import AuditRunConfig, one_run_audit
 from attacks.bank import Recipe
 from core.cache import Cache
+from defenses import DefenseSpec
 from targets.data.synthetic import SyntheticConfig, generate
 from targets.data.windows import build_windows
 from targets.model import ModelConfig
@@ -26,7 +27,7 @@ def data():
 
 def recipe(defense: str, **settings) -> Recipe:
     return Recipe(model_cfg=ModelConfig(variant="pico"), train_cfg=TrainConfig(epochs=2, batch_size=16),
-                  defense=defense, defense_settings=settings, eps=1.0, delta=1e-5, seed=5)
+                  defense=DefenseSpec.builtin(defense, settings), eps=1.0, delta=1e-5, seed=5)
 
 
 def test_a_canary_is_its_source_window_with_the_given_label(data):

@@ -1,5 +1,6 @@
-"""The content-addressed cache (core/cache.py): an entry is found again only by the same key and the
-same code, a model survives an edit of code that does not train it, and a bad entry is a miss."""
+"""The content-addressed cache (core/cache.py): an entry is found again only by the same key, the same
+code and the same key format, a model survives an edit of code that does not train it, and a bad
+entry is a miss."""
 from __future__ import annotations
 
 import pickle
@@ -10,7 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from core.cache import CODE_OF_KIND, COMPUTING, SOURCE_ROOT, Cache, code_digest
+import core.cache
+from core.cache import CACHE_FORMAT, CODE_OF_KIND, COMPUTING, SOURCE_ROOT, Cache, code_digest
 
 
 def code_tree(tmp_path: Path) -> Path:
@@ -90,3 +92,19 @@ def test_a_pickled_cache_digests_the_code_where_it_is_unpickled(tmp_path: Path) 
     copy = pickle.loads(pickle.dumps(cache))
     assert copy.root == cache.root and copy._code == {}
     assert copy.load_state("job", "k") is not None  # the same code here: the same entry
+
+
+def test_an_entry_of_another_key_format_is_a_miss(tmp_path: Path, monkeypatch) -> None:
+    # the format version leads every file name and is in its digest: an entry an older layout of
+    # the keys wrote is never found, with no branch in any key builder to reproduce the old key
+    monkeypatch.setattr(core.cache, "CACHE_FORMAT", CACHE_FORMAT - 1)
+    Cache(tmp_path).save_state("model", "k", {"w": torch.zeros(1)})
+    Cache(tmp_path).save_arrays("signals", "k", {"a": np.ones(2)})
+    assert Cache(tmp_path).load_state("model", "k") is not None
+    (old,) = (tmp_path / "model").glob("*.pt")
+    assert old.name.startswith(f"v{CACHE_FORMAT - 1}-")
+    monkeypatch.setattr(core.cache, "CACHE_FORMAT", CACHE_FORMAT)
+    assert Cache(tmp_path).load_state("model", "k") is None and Cache(tmp_path).load_arrays("signals", "k") is None
+    Cache(tmp_path).save_state("model", "k", {"w": torch.ones(1)})
+    names = sorted(p.name.split("-")[0] for p in (tmp_path / "model").glob("*.pt"))
+    assert names == sorted([f"v{CACHE_FORMAT - 1}", f"v{CACHE_FORMAT}"])

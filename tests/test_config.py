@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from core.config import Config, require
+from core.config import Config, derived, require
 from core.errors import ConfigError
 from core.seeds import derive, np_rng, torch_gen
 
@@ -99,6 +99,53 @@ def test_overrides_apply_to_a_partial_dict_before_anything_validates() -> None:
         Paired.overridden({}, ["inner.nope=1"])
     with pytest.raises(ConfigError, match="'epochs' is not a config section"):
         Outer.overridden({"epochs": 1}, ["epochs.x=1"])
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Knob(Config):
+    """A class that renamed a key: `clip` is now `max_grad_norm`."""
+
+    RENAMED = {"clip": "max_grad_norm"}
+
+    max_grad_norm: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Holder(Config):
+    knob: Knob = dataclasses.field(default_factory=Knob)
+    label: str = "x"
+    twice: str | None = derived()  # computed from `label`, never serialised
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "twice", self.label * 2)
+        super().__post_init__()
+
+
+def test_a_renamed_key_is_refused_with_one_line_naming_the_new_one() -> None:
+    with pytest.raises(ConfigError, match=r"^Knob.clip: renamed; use max_grad_norm$"):
+        Knob.from_dict({"clip": 2.0})
+    with pytest.raises(ConfigError, match=r"^Knob.clip: renamed; use max_grad_norm$"):
+        Holder.from_dict({"knob": {"clip": 2.0}})
+    with pytest.raises(ConfigError, match=r"^--set knob.clip: Knob.clip: renamed; use max_grad_norm$"):
+        Holder.overridden({}, ["knob.clip=2"])
+    assert Knob.from_dict({"max_grad_norm": 2.0}).max_grad_norm == 2.0
+
+
+def test_saved_data_is_read_under_the_new_names() -> None:
+    data, notes = Holder.renamed_keys({"knob": {"clip": 2.0}, "label": "y"})
+    assert data == {"knob": {"max_grad_norm": 2.0}, "label": "y"} and notes == ["Knob.clip -> max_grad_norm"]
+    assert Holder.from_dict(data).knob.max_grad_norm == 2.0
+    both = {"knob": {"clip": 2.0, "max_grad_norm": 3.0}}  # both names: left for from_dict to refuse
+    assert Holder.renamed_keys(both) == (both, [])
+
+
+def test_a_derived_field_is_not_configuration() -> None:
+    cfg = Holder(label="ab")
+    assert cfg.twice == "abab" and "twice" not in cfg.to_dict()
+    assert Holder.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ConfigError, match="unknown key.*'twice'"):
+        Holder.from_dict({"twice": "no"})
+    assert dataclasses.replace(cfg, label="c").twice == "cc"  # replace passes it on; __post_init__ decides
 
 
 def test_digest_changes_with_content() -> None:

@@ -109,6 +109,21 @@ def test_unknown_config_key_fails(name: str) -> None:
         DEFENSES[name].config_cls.from_dict({"no_such_option": 1})
 
 
+CLIPPING = sorted(n for n, cls in DEFENSES.items() if "max_grad_norm" in cls.config_cls().to_dict())
+
+
+@pytest.mark.parametrize("name", CLIPPING)
+def test_the_clipping_norm_has_one_name_in_every_defense(name: str) -> None:
+    # C is `max_grad_norm` wherever a defense clips per-sample contributions; AdaCliP's old name is
+    # refused with one line that names the new one
+    assert {"dpsgd", "adaclip", "dpsgd-user", "gani-dp"} <= set(CLIPPING)
+    defense = DEFENSES[name](DEFENSES[name].config_cls.from_dict({"max_grad_norm": 2.5}), PLAN)
+    assert defense.clip_norm() == 2.5
+    if name == "adaclip":
+        with pytest.raises(ConfigError, match=r"^AdaClipConfig.clip_norm: renamed; use max_grad_norm$"):
+            DEFENSES[name].config_cls.from_dict({"clip_norm": 2.5})
+
+
 # -- DP-SGD ------------------------------------------------------------------------------------
 def _slow_clip_ratios(before, grads: dict[str, torch.Tensor]) -> torch.Tensor:
     """Each row's norm in the space the defense clips in, over C, one row at a time in float64,
@@ -226,7 +241,7 @@ def test_dpsgd_config_validation(kwargs: dict, field: str) -> None:
 def test_adaclip_reduces_to_dpsgd_at_zero_mean_unit_scale() -> None:
     grads = make_grads(True, batch=7, scale=3.0)
     dp = DpSgd(DpSgdConfig(max_grad_norm=1.5, noise_multiplier=1.1), PLAN)
-    ada = AdaClip(AdaClipConfig(clip_norm=1.5, noise_multiplier=1.1), PLAN)
+    ada = AdaClip(AdaClipConfig(max_grad_norm=1.5, noise_multiplier=1.1), PLAN)
     first = ada.release(grads, generator=gen(4))  # the initial state is m = 0, b = 1
     ref = dp.release(grads, generator=gen(4))
     for k in SHAPES:

@@ -14,9 +14,9 @@ from attacks.gia.evaluate import Reference, score_setting, summarize
 from attacks.gia.head import head_labels
 from attacks.gia.invertgrad import InvertGrad, InvertGradConfig
 from attacks.gia.matching import GradientMatching, _Net
-from attacks.gia.run import GiaRunConfig, draw_windows
+from attacks.gia.run import GiaRunConfig, draw_windows, release_kind
 from core.errors import ConfigError
-from defenses import DEFENSES, TrainingPlan
+from defenses import DEFENSES, TrainingPlan, build_defense
 from targets.data.synthetic import SyntheticConfig, generate
 from targets.data.windows import build_windows
 from targets.grads import per_example_loss
@@ -205,11 +205,24 @@ def test_own_recording_windows_are_not_distractors_but_count_for_recording_ident
 
 
 def test_gia_config_names_the_bad_value():
-    with pytest.raises(ConfigError, match="headline"):
-        GiaRunConfig(headline={"gani": "adaptive"})
+    with pytest.raises(ConfigError, match=r"HeadlineConfig: unknown key.*'gani'.*\['default', 'low_rank'\]"):
+        GiaRunConfig.from_dict({"headline": {"gani": "adaptive"}})  # the choice is per capability, not name
+    with pytest.raises(ConfigError, match="HeadlineConfig.low_rank='nope'"):
+        GiaRunConfig.from_dict({"headline": {"low_rank": "nope"}})
     with pytest.raises(ConfigError, match="n_windows"):
         GiaRunConfig(batch_size=4, n_windows=6)
     with pytest.raises(ConfigError, match="multi_batch_size"):
         GiaRunConfig(multi_batch_size=1)
-    assert GiaRunConfig().headline_for("dpsgd") == "invertgrad"
-    assert GiaRunConfig().headline_for("gani") == "adaptive"
+
+
+@pytest.mark.parametrize("name", sorted(DEFENSES))
+def test_the_headline_follows_the_declared_rank_of_every_builtin(name):
+    defense = build_defense(name, {}, TrainingPlan(dataset_size=100, batch_size=10, steps=5, eps=1.0, delta=1e-5))
+    low_rank = defense.subspace_rank() is not None
+    assert release_kind(defense) == ("low_rank" if low_rank else "default")
+    cfg = GiaRunConfig()
+    assert cfg.headline_for(release_kind(defense)) == ("adaptive" if low_rank else "invertgrad")
+    assert cfg.attacks_for(release_kind(defense)) == ["analytic", "invertgrad"] + (["adaptive"] if low_rank else [])
+    # a user overrides one kind; the other keeps its default
+    changed = GiaRunConfig().with_overrides(["headline.low_rank=dlg"])
+    assert changed.headline_for("low_rank") == "dlg" and changed.headline_for("default") == "invertgrad"

@@ -1,26 +1,24 @@
 """The README's eps grid on `default` is kept as finished run folders, one per job, under
-results/default-grid/. Each must be a job of `python run_audit.py --defense all --eps 0.5,1,2,4,8` at
-today's `default` settings (a change to the profile that moves the job keys makes them stale, and this
-test says so), and together they must merge into one table (`--report-only ... --out`)."""
+results/default-grid/. They are data, written by older versions: each must still be readable (its
+config.json through `pipeline.config.migrate_saved`), hold the one job its config names, and together
+they must merge into one table (`--report-only ... --out`). Whether a folder's settings are still
+today's `default` is a fact about it (`pipeline.run.folder_matches_today`), not a condition of the
+suite: a profile change makes folders stale, and the index of results/ says which."""
 from __future__ import annotations
 
 import csv
 import json
+import shutil
 from pathlib import Path
 
 import pytest
 
 import run_audit
-from pipeline.config import from_dict, job_key, jobs
+from pipeline.config import jobs, migrate_saved
+from pipeline.run import folder_matches_today, read_config
 
 GRID = Path(__file__).resolve().parents[1] / "results" / "default-grid"
 FOLDERS = sorted(p for p in GRID.iterdir() if p.is_dir()) if GRID.exists() else []
-
-
-def grid_keys() -> dict[str, tuple[str, float | None]]:
-    cfg = run_audit.load_config(run_audit.build_parser().parse_args(
-        ["--profile", "default", "--defense", "all", "--eps", "0.5,1,2,4,8"]))
-    return {job_key(cfg, name, eps, cfg.run.seed): (name, eps) for name, eps in jobs(cfg)}
 
 
 def test_the_grid_has_finished_jobs() -> None:
@@ -28,13 +26,56 @@ def test_the_grid_has_finished_jobs() -> None:
 
 
 @pytest.mark.parametrize("folder", FOLDERS, ids=[p.name for p in FOLDERS])
-def test_each_kept_folder_is_one_job_of_the_grid_at_todays_settings(folder: Path) -> None:
-    cfg = from_dict(json.loads((folder / "config.json").read_text()))
+def test_each_kept_folder_is_readable_and_holds_its_one_job(folder: Path) -> None:
+    cfg = read_config(folder)
     (job,) = jobs(cfg)
-    key = job_key(cfg, *job, cfg.run.seed)
-    assert grid_keys().get(key) == job, f"{folder.name}: not a job of today's default grid (stale?)"
     rows = [json.loads(line) for line in (folder / "results.jsonl").read_text().splitlines()]
     assert {(r["defense"], r["eps_target"], r["seed"]) for r in rows} == {(job[0], job[1], cfg.run.seed)}
+    matches, differ = folder_matches_today(folder)
+    assert matches == (not differ) and all(isinstance(k, str) and "." in k for k in differ)
+
+
+def test_a_folder_differs_from_today_by_the_dotted_keys_it_changed(tmp_path: Path) -> None:
+    folder = tmp_path / "dpsgd-eps1"
+    shutil.copytree(GRID / "dpsgd-eps1", folder)
+    data = json.loads((folder / "config.json").read_text())
+    data["train"]["epochs"] += 1
+    data["defense_settings"] = {"dpsgd": {"max_grad_norm": 2.0}}
+    (folder / "config.json").write_text(json.dumps(data))
+    matches, differ = folder_matches_today(folder)
+    assert not matches and differ == ["defense_settings.dpsgd.max_grad_norm", "train.epochs"]
+
+
+def test_an_old_config_is_read_through_the_migration(tmp_path: Path) -> None:
+    data = json.loads((GRID / "none" / "config.json").read_text())
+    # what the older version wrote: GIA choices by defense name, AdaCliP's C as clip_norm
+    data["gia"]["headline"] = {"*": "invertgrad", "gani": "adaptive", "directional": "adaptive", "gani-dp": "adaptive"}
+    data["gia"]["extra"] = {"gani": ["adaptive"], "directional": ["adaptive"], "gani-dp": ["adaptive"]}
+    data["defense_settings"] = {"adaclip": {"clip_norm": 1.5}}
+    migrated, notes = migrate_saved(data)
+    assert migrated["gia"]["headline"] == {"low_rank": "adaptive", "default": "invertgrad"}
+    assert migrated["gia"]["extra"] == {"low_rank": ["adaptive"], "default": []}
+    assert migrated["defense_settings"] == {"adaclip": {"max_grad_norm": 1.5}} and len(notes) == 3
+    folder = tmp_path / "none"
+    shutil.copytree(GRID / "none", folder)
+    (folder / "config.json").write_text(json.dumps(data))
+    cfg = read_config(folder)
+    assert cfg.defense_config("adaclip").max_grad_norm == 1.5 and cfg.gia.headline.low_rank == "adaptive"
+    assert run_audit.main(["--report-only", str(folder), "--quiet"]) == 0
+
+
+def test_an_old_config_that_cannot_be_read_exits_2_saying_why(tmp_path: Path, capsys) -> None:
+    folder = tmp_path / "none"
+    shutil.copytree(GRID / "none", folder)
+    data = json.loads((folder / "config.json").read_text())
+    data["gia"]["headline"] = {"*": "invertgrad", "gani": "adaptive", "directional": "dlg"}  # no per-kind form
+    (folder / "config.json").write_text(json.dumps(data))
+    before = sorted(p.name for p in folder.iterdir())
+    assert run_audit.main(["--report-only", str(folder), "--quiet"]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith(f"error: --report-only {folder}: its config.json cannot be read by this version")
+    assert "gia.headline" in line and "low_rank" in line
+    assert sorted(p.name for p in folder.iterdir()) == before
 
 
 def test_the_kept_jobs_merge_into_one_table(tmp_path: Path) -> None:

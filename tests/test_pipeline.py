@@ -3,13 +3,14 @@ attack-family registry; the defense seam that attacks and audits use."""
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import pytest
 import torch
 
 import run_audit
 from core import schema
-from defenses import DEFENSES, TrainingPlan, build_defense
+from defenses import DEFENSES, DefenseSpec, TrainingPlan, build_defense
 from defenses.base import Defense
 from pipeline.config import ATTACK_FAMILIES, gate_digest, job_key, jobs, run_digest
 from pipeline.families import FAMILIES
@@ -34,6 +35,21 @@ def test_job_key_depends_on_what_determines_the_row_only() -> None:
                        "dpsgd", 1.0, 0),
                job_key(config("--defense", "dpsgd", "--set", "train.epochs=3"), "dpsgd", 1.0, 0)]
     assert len({key, *changed}) == 1 + len(changed)
+
+
+def test_a_job_key_holds_its_plugin_files_content_and_the_config_carries_specs(tmp_path: Path) -> None:
+    plugin = tmp_path / "mine.py"
+    plugin.write_text((Path(__file__).parent / "plugins" / "low_rank.py").read_text())
+    cfg = config("--plugin", str(plugin), "--defense", "truncate,dpsgd")
+    spec = cfg.defense_spec("truncate")
+    assert spec.plugin.path == str(plugin.resolve()) and spec.settings == {"rank": 2}
+    assert cfg.defense_spec("dpsgd").plugin is None and cfg.defense_spec("dpsgd") == DefenseSpec.builtin("dpsgd")
+    key = job_key(cfg, "truncate", None, 0)
+    assert job_key(config("--plugin", str(plugin), "--defense", "truncate"), "truncate", None, 0) == key
+    plugin.write_text(plugin.read_text() + "# edited\n")  # another file content: another job
+    assert job_key(config("--plugin", str(plugin), "--defense", "truncate"), "truncate", None, 0) != key
+    # the catalog is read once: a copy of the config with other rows keeps it
+    assert dataclasses.replace(cfg.run, eps=(2.0,)).catalog is cfg.run.catalog
 
 
 def test_gate_and_run_folder_digests_are_built_from_the_job_keys() -> None:
@@ -69,7 +85,7 @@ def test_the_defense_seam_declares_what_attacks_may_ask(name: str) -> None:
     assert rank is None or (isinstance(rank, int) and rank >= 1)
     settings = d.config.to_dict()
     # the declarations follow the config: changing the declared field changes the answer
-    for field, value in (("max_grad_norm", 3.0), ("clip_norm", 3.0), ("clip", 3.0)):
+    for field, value in (("max_grad_norm", 3.0), ("clip", 3.0)):
         if field in settings and clip is not None:
             assert build_defense(name, {field: value}, _plan()).clip_norm() == 3.0
     if "rank" in settings:

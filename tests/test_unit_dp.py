@@ -10,7 +10,7 @@ import torch
 from attacks.audit.run import gradient_pool
 from attacks.bank import Recipe
 from core.cache import Cache
-from defenses import DEFENSES, TrainingPlan, build_defense
+from defenses import DEFENSES, DefenseSpec, TrainingPlan, build_defense
 from defenses.accounting import calibrate
 from defenses.base import UnitSampling
 from targets.data.synthetic import SyntheticConfig, generate
@@ -43,7 +43,7 @@ def data():
 
 def recipe(defense: str, **settings) -> Recipe:
     return Recipe(model_cfg=ModelConfig(variant="pico"), train_cfg=TrainConfig(epochs=1, batch_size=16),
-                  defense=defense, defense_settings=settings, eps=1.0, delta=1e-5, seed=5)
+                  defense=DefenseSpec.builtin(defense, settings), eps=1.0, delta=1e-5, seed=5)
 
 
 # -- the pieces ----------------------------------------------------------------------------------

@@ -11,7 +11,7 @@ from attacks.audit.one_run import best_score_and_guesses
 from attacks.audit.whitebox import DiracCanaries, choose_cells, white_box_one_run
 from attacks.bank import Recipe
 from core.cache import Cache
-from defenses import TrainingPlan, build_defense
+from defenses import DefenseSpec, TrainingPlan, build_defense
 from targets.data.synthetic import SyntheticConfig, generate
 from targets.data.windows import build_windows
 from targets.model import ModelConfig, build_model
@@ -28,7 +28,7 @@ def data():
 
 def recipe(defense: str, **settings) -> Recipe:
     return Recipe(model_cfg=ModelConfig(variant="pico"), train_cfg=TrainConfig(epochs=2, batch_size=16),
-                  defense=defense, defense_settings=settings, eps=1.0, delta=1e-5, seed=5)
+                  defense=DefenseSpec.builtin(defense, settings), eps=1.0, delta=1e-5, seed=5)
 
 
 def test_cells_use_distinct_rows_and_columns(data):

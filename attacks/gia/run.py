@@ -8,8 +8,9 @@ checkpoint get different windows, so their attempts are independent. Each update
 state the defense had at that checkpoint; attacks receive only the `Observation`.
 
 What runs where (the budget, docs/methods.md section 3.7):
-- the headline attack, fixed per defense in `headline` (never chosen with the ground truth), on
-  every window of both settings;
+- the headline attack, fixed per kind of release in `headline` (never chosen with the ground
+  truth, never by the defense's name): `low_rank` for a defense that declares a rank-k release
+  (`Defense.subspace_rank()` not None), `default` for any other; on every window of both settings;
 - the other attacks (`attacks`, `extra`) on the first `n_detail` windows of the B = 1 setting;
 - independent problems are solved together (`GradientAttack.run_batch`, vmapped), and the jobs
   (attack x checkpoint x setting) are spread over `workers` processes, one thread each.
@@ -36,29 +37,65 @@ from core.backends import LOCAL, Backend
 from core.config import Config, require
 from core.results import Measure
 from core.seeds import derive, np_rng, torch_gen
-from defenses import DEFENSES, load_plugins
+from defenses import Defense, DefenseSpec
 from targets.data.windows import WindowSet
 from targets.model import build_model
 from targets.train import TrainedModel
 
 CHECKPOINTS = ("early", "final")
 log = logging.getLogger(__name__)
-ANY_DEFENSE = "*"
-LOW_RANK = ("gani", "directional", "gani-dp")  # low-rank releases: the adaptive attack is their headline
+LOW_RANK, DEFAULT = "low_rank", "default"
+RELEASE_KINDS = (LOW_RANK, DEFAULT)  # what a defense's declared capabilities make of its release
+
+
+def release_kind(defense: Defense) -> str:
+    """`low_rank` when the defense declares that its release lies in a rank-k subspace
+    (`subspace_rank()` not None), else `default`: what the attack choice reads, never a name."""
+    return LOW_RANK if defense.subspace_rank() is not None else DEFAULT
+
+
+def _known_attacks(cfg: Config, field: str, names: tuple[str, ...]) -> None:
+    for a in names:
+        require(a in GIA_ATTACKS, cfg, field, a, f"unknown GIA attack; choose from {sorted(GIA_ATTACKS)}")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class HeadlineConfig(Config):
+    """The headline attack per kind of release (`release_kind`)."""
+
+    RENAMED = {"*": DEFAULT}  # the catch-all of the name-keyed form
+
+    low_rank: str = "adaptive"
+    default: str = "invertgrad"
+
+    def validate(self) -> None:
+        for kind in RELEASE_KINDS:
+            _known_attacks(self, kind, (getattr(self, kind),))
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ExtraConfig(Config):
+    """Further attacks per kind of release, run on the n_detail windows like `attacks`."""
+
+    low_rank: tuple[str, ...] = ("adaptive",)
+    default: tuple[str, ...] = ()
+
+    def validate(self) -> None:
+        for kind in RELEASE_KINDS:
+            _known_attacks(self, kind, getattr(self, kind))
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class GiaRunConfig(Config):
-    """attacks: run against every defense (on n_detail windows); extra: defense -> further attacks;
-    headline: defense -> the headline attack ("*" for any other defense); attack_settings: attack ->
-    config dict (budgets); batch_size / n_windows: the headline setting; multi_batch_size /
+    """attacks: run against every defense (on n_detail windows); extra: kind of release -> further
+    attacks; headline: kind of release -> the headline attack (kinds: `release_kind`); attack_settings:
+    attack -> config dict (budgets); batch_size / n_windows: the headline setting; multi_batch_size /
     n_multi_windows: the B > 1 setting (0 = off); null_shifts: other batches each batch is scored
     against for the null; workers: processes for the attack jobs."""
 
     attacks: tuple[str, ...] = ("analytic", "invertgrad")
-    extra: dict = dataclasses.field(default_factory=lambda: {d: ["adaptive"] for d in LOW_RANK})
-    headline: dict = dataclasses.field(
-        default_factory=lambda: {ANY_DEFENSE: "invertgrad", **{d: "adaptive" for d in LOW_RANK}})
+    extra: ExtraConfig = dataclasses.field(default_factory=ExtraConfig)
+    headline: HeadlineConfig = dataclasses.field(default_factory=HeadlineConfig)
     attack_settings: dict = dataclasses.field(default_factory=dict)
     batch_size: int = 1
     n_windows: int = 64
@@ -73,16 +110,7 @@ class GiaRunConfig(Config):
     workers: int = 2
 
     def validate(self) -> None:
-        names = list(self.attacks) + [a for v in self.extra.values() for a in v] + list(self.headline.values())
-        for a in names:
-            require(a in GIA_ATTACKS, self, "attacks", a, f"unknown GIA attack; choose from {sorted(GIA_ATTACKS)}")
-        for d in self.extra:
-            require(d in DEFENSES, self, "extra", d, f"unknown defense; known {sorted(DEFENSES)}")
-        require(ANY_DEFENSE in self.headline, self, "headline", self.headline,
-                f"needs an entry {ANY_DEFENSE!r} for defenses without their own")
-        for d in self.headline:
-            require(d == ANY_DEFENSE or d in DEFENSES, self, "headline", d,
-                    f"unknown defense; known {sorted(DEFENSES)}")
+        _known_attacks(self, "attacks", self.attacks)
         for name, settings in self.attack_settings.items():
             require(name in GIA_ATTACKS, self, "attack_settings", name, f"unknown attack; known {sorted(GIA_ATTACKS)}")
             GIA_ATTACKS[name].config_cls.from_dict(settings)
@@ -106,11 +134,12 @@ class GiaRunConfig(Config):
         require(self.n_boot >= 100, self, "n_boot", self.n_boot, "must be >= 100")
         require(1 <= self.workers <= 64, self, "workers", self.workers, "must be in 1..64")
 
-    def headline_for(self, defense: str) -> str:
-        return self.headline.get(defense, self.headline[ANY_DEFENSE])
+    def headline_for(self, kind: str) -> str:
+        """The headline attack of a release of this kind (`release_kind`)."""
+        return getattr(self.headline, kind)
 
-    def attacks_for(self, defense: str) -> list[str]:
-        names = list(self.attacks) + list(self.extra.get(defense, [])) + [self.headline_for(defense)]
+    def attacks_for(self, kind: str) -> list[str]:
+        names = list(self.attacks) + list(getattr(self.extra, kind)) + [self.headline_for(kind)]
         return list(dict.fromkeys(names))
 
     def settings(self) -> list[int]:
@@ -167,34 +196,34 @@ def _pack(observations: list[Observation]) -> tuple[dict, list[dict]]:
     return common, [{k: v.cpu().numpy() for k, v in o.released.items()} for o in observations]
 
 
-def _unpack(common: dict, released: list[dict]) -> list[Observation]:
+def _unpack(common: dict, released: list[dict], spec: DefenseSpec) -> list[Observation]:
     state = types.MappingProxyType({k: torch.from_numpy(v) for k, v in common["state"].items()})
-    config = DEFENSES[common["defense_name"]].config_cls.from_dict(common["defense_config"])
+    config = spec.defense_cls().config_cls.from_dict(common["defense_config"])
     return [Observation(**{**common, "state": state, "defense_config": config,
                            "released": types.MappingProxyType({k: torch.from_numpy(v) for k, v in r.items()})})
             for r in released]
 
 
-def _solve(plugins: tuple[str, ...], job: tuple) -> tuple[np.ndarray, np.ndarray]:
-    """A backend task: one job (attack, settings, packed observations, seeds), solved on the CPU;
-    stacked reconstructions (K, B, 6, T), (K, B, 2)."""
-    load_plugins(list(plugins))  # a fresh worker knows the built-in defenses only
+def _solve(spec: DefenseSpec, job: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """A backend task: one job (attack, settings, packed observations, seeds) against the defense of
+    `spec` (a fresh worker imports a plug-in's file from it), solved on the CPU; stacked
+    reconstructions (K, B, 6, T), (K, B, 2)."""
     name, settings, (common, released), seeds = job
     attack = GIA_ATTACKS[name](GIA_ATTACKS[name].config_cls.from_dict(settings))
     gens = [torch.Generator().manual_seed(s) for s in seeds]
     start = time.perf_counter()
-    recs = attack.run_batch(_unpack(common, released), generators=gens)
+    recs = attack.run_batch(_unpack(common, released, spec), generators=gens)
     log.info("gia %s: %d problems at B=%d in %.1f s", name, len(recs), common["batch_size"],
              time.perf_counter() - start)
     # K x (B, 6, T) -> (K, B, 6, T); K x (B, 2) -> (K, B, 2)
     return (np.stack([r.x_hat.detach().numpy() for r in recs]), np.stack([r.y_hat.detach().numpy() for r in recs]))
 
 
-def _run_jobs(jobs: list[tuple], workers: int, plugins: tuple[str, ...] = (),
+def _run_jobs(jobs: list[tuple], workers: int, spec: DefenseSpec,
               backend: Backend = LOCAL) -> list[tuple[np.ndarray, np.ndarray]]:
     """Every job's result in job order; the biggest jobs go first so that the pool ends together."""
     order = sorted(range(len(jobs)), key=lambda i: -len(jobs[i][2][1]) * jobs[i][2][0]["batch_size"])
-    done = backend.map(_solve, plugins, [jobs[i] for i in order], workers=workers, desc="gia jobs")
+    done = backend.map(_solve, spec, [jobs[i] for i in order], workers=workers, desc="gia jobs")
     out: list[Any] = [None] * len(jobs)
     for i, res in zip(order, done, strict=True):
         out[i] = res
@@ -204,8 +233,9 @@ def _run_jobs(jobs: list[tuple], workers: int, plugins: tuple[str, ...] = (),
 def run_gia(target: TrainedModel, recipe: Recipe, windows: WindowSet, train_idx: np.ndarray,
             cfg: GiaRunConfig, *, backend: Backend = LOCAL) -> GiaResult:
     rng = np_rng(recipe.seed, "gia", "windows")
-    head = cfg.headline_for(recipe.defense)
-    names = cfg.attacks_for(recipe.defense)
+    kind = release_kind(target.defense)  # the target's declared capabilities, not its name
+    head = cfg.headline_for(kind)
+    names = cfg.attacks_for(kind)
     sizes = {cfg.batch_size: cfg.n_windows}  # B -> windows attacked per checkpoint
     if cfg.multi_batch_size:
         sizes[cfg.multi_batch_size] = cfg.n_multi_windows
@@ -244,7 +274,7 @@ def run_gia(target: TrainedModel, recipe: Recipe, windows: WindowSet, train_idx:
                 seeds = [derive(recipe.seed, "gia", name, ckpt, b, k) for k in range(n)]
                 jobs.append((name, cfg.attack_settings.get(name, {}), _pack(obs[:n]), seeds))
                 keys.append((name, ckpt, b))
-    results = _run_jobs(jobs, cfg.workers, tuple(recipe.plugins), backend)
+    results = _run_jobs(jobs, cfg.workers, recipe.defense, backend)
 
     numbers, per_window = {}, {}
     for (name, ckpt, b), (x_hat, y_hat) in zip(keys, results, strict=True):
