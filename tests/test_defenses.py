@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 import math
+from pathlib import Path
 
 import pytest
 import torch
 from torch import nn
 
+import run_audit
 from core.errors import ConfigError
 from defenses import DEFENSES, TrainingPlan
 from defenses.accounting import gaussian_step_epsilon, noise_multiplier
@@ -122,6 +125,17 @@ def test_the_clipping_norm_has_one_name_in_every_defense(name: str) -> None:
     if name == "adaclip":
         with pytest.raises(ConfigError, match=r"^AdaClipConfig.clip_norm: renamed; use max_grad_norm$"):
             DEFENSES[name].config_cls.from_dict({"clip_norm": 2.5})
+
+
+def test_the_old_adaclip_key_exits_2_naming_the_new_one(tmp_path: Path, capsys) -> None:
+    profile = json.loads((Path(run_audit.__file__).parent / "configs" / "smoke.json").read_text())
+    profile["defense_settings"] = {"adaclip": {"clip_norm": 2.0}}
+    (tmp_path / "old.json").write_text(json.dumps(profile))
+    for how in (["--set", "defense_settings.adaclip.clip_norm=2"], ["--profile", str(tmp_path / "old.json")]):
+        out = tmp_path / "run"
+        assert run_audit.main(["--profile", "smoke", "--defense", "adaclip", "--quiet", "--out", str(out), *how]) == 2
+        assert capsys.readouterr().err == "error: AdaClipConfig.clip_norm: renamed; use max_grad_norm\n"
+        assert not out.exists()
 
 
 # -- DP-SGD ------------------------------------------------------------------------------------
