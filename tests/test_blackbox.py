@@ -4,30 +4,21 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import pico_recipe, synthetic_windows
 
 from attacks.audit.blackbox import black_box_one_run, random_velocities, with_canaries
 from attacks.audit.run import AuditRunConfig, one_run_audit
-from attacks.bank import Recipe
 from core.cache import Cache
-from defenses import DefenseSpec
-from targets.data.synthetic import SyntheticConfig, generate
-from targets.data.windows import build_windows
-from targets.model import ModelConfig
-from targets.train import TrainConfig
 
 
 @pytest.fixture(scope="module")
 def data():
-    recs = generate(SyntheticConfig(n_subjects=2, recordings_per_subject=2, duration_s=14.0),
-                    rng=np.random.default_rng(0))
-    windows = build_windows(recs, stride=40)
+    windows = synthetic_windows(2, 2, duration_s=14.0, stride=40)
     idx = np.arange(len(windows))
     return windows, idx[: len(idx) // 2], idx[len(idx) // 2:]  # training windows, held-out canary sources
 
 
-def recipe(defense: str, **settings) -> Recipe:
-    return Recipe(model_cfg=ModelConfig(variant="pico"), train_cfg=TrainConfig(epochs=2, batch_size=16),
-                  defense=DefenseSpec.builtin(defense, settings), eps=1.0, delta=1e-5, seed=5)
+recipe = pico_recipe  # tests/helpers.py: pico, batch 16, two epochs
 
 
 def test_a_canary_is_its_source_window_with_the_given_label(data):

@@ -7,6 +7,7 @@ import time
 import numpy as np
 import pytest
 import torch
+from helpers import synthetic_windows
 
 from attacks.gia import metrics as M
 from attacks.gia.adaptive import Adaptive, AdaptiveConfig, layerwise_cosine_loss
@@ -22,33 +23,18 @@ from attacks.gia.invertgrad import InvertGrad, InvertGradConfig
 from attacks.gia.registry import GIA_ATTACKS
 from core.errors import ConfigError
 from defenses import DEFENSES, TrainingPlan
-from targets.data.synthetic import SyntheticConfig, generate
-from targets.data.windows import build_windows
 from targets.grads import per_example_loss
 from targets.model import ModelConfig, build_model
 
 PLAN = TrainingPlan(dataset_size=1000, batch_size=8, steps=100, eps=1.0, delta=1e-5)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    # tiny double-backprop graphs: one thread avoids contention on shared CPUs (restored after)
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py, as is the `model` fixture
 
 
 @pytest.fixture(scope="module")
 def windows():
-    recs = generate(SyntheticConfig(n_subjects=3, recordings_per_subject=1, duration_s=20.0),
-                    rng=np.random.default_rng(0))
-    return build_windows(recs, stride=50)
-
-
-@pytest.fixture(scope="module")
-def model():
-    return build_model(ModelConfig(variant="pico", drop_path=0.1), generator=torch.Generator().manual_seed(0))
+    return synthetic_windows(3, 1, duration_s=20.0, stride=50)
 
 
 def defense(name: str, plan: TrainingPlan = PLAN):

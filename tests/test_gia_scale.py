@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from helpers import synthetic_windows
 
 from attacks.gia.adaptive import Adaptive, AdaptiveConfig, _matrix, layerwise_cosine_loss
 from attacks.gia.base import observe, total_cosine_loss, tv1d
@@ -14,37 +15,23 @@ from attacks.gia.evaluate import Reference, score_setting, summarize
 from attacks.gia.head import head_labels
 from attacks.gia.invertgrad import InvertGrad, InvertGradConfig
 from attacks.gia.matching import GradientMatching, _Net
+from attacks.gia.registry import GIA_ATTACKS
 from attacks.gia.run import GiaRunConfig, draw_windows, release_kind
 from core.errors import ConfigError
 from defenses import DEFENSES, TrainingPlan, build_defense
-from targets.data.synthetic import SyntheticConfig, generate
-from targets.data.windows import build_windows
 from targets.grads import per_example_loss
-from targets.model import ModelConfig, build_model
 
 PLAN = TrainingPlan(dataset_size=1000, batch_size=8, steps=100, eps=1.0, delta=1e-5)
 MATCHING = [InvertGrad(InvertGradConfig(steps=4, restarts=2, signed=False)),
             Adaptive(AdaptiveConfig(steps=4, restarts=2, signed=False, fallback_rank=3))]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py, as is the `model` fixture
 
 
 @pytest.fixture(scope="module")
 def windows():
-    recs = generate(SyntheticConfig(n_subjects=4, recordings_per_subject=2, duration_s=20.0),
-                    rng=np.random.default_rng(0))
-    return build_windows(recs, stride=50)
-
-
-@pytest.fixture(scope="module")
-def model():
-    return build_model(ModelConfig(variant="pico", drop_path=0.1), generator=torch.Generator().manual_seed(0))
+    return synthetic_windows(4, 2, duration_s=20.0, stride=50)
 
 
 def _observations(model, windows, name: str, idx: list[list[int]]):
@@ -188,6 +175,40 @@ def test_null_a_reconstruction_of_another_recording_scores_at_chance(windows):
     s = summarize(found, n_boot=200, rng=np.random.default_rng(0))
     assert s["success"] == 0.0 and s["identified"] <= 0.25
     assert s["rs_excess_lo"] <= 0.0 <= s["rs_excess_hi"]
+
+
+CHEAP = {"steps": 2, "restarts": 1, "max_iter": 1}  # the budget fields a registered attack has, if any
+
+
+@pytest.mark.parametrize("name", sorted(GIA_ATTACKS))
+def test_null_every_attack_on_a_release_of_pure_noise_is_at_chance(name, model, windows):
+    """The released update is Gaussian noise drawn independently of the window (B = 1, 8 windows
+    from 8 recordings): whatever the attack outputs carries no information about its window, so every
+    score is at chance. Chance here: a reconstruction independent of its source beats all M > 500
+    distractors of other recordings with probability about 1 / (M + 1) < 0.002, and a random label
+    lies within 0.1 m/s of the truth rarely, so 2 or more of 8 windows identified (or succeeding, or
+    labelled within 0.1 m/s) has probability below 28 / 500^2 ~ 1e-4 under the null: the test allows 1.
+    RS exceeds its own null pairing by at most 0.05 (measured: |excess| <= 0.002, intervals +-0.012)."""
+    cls = GIA_ATTACKS[name]
+    fields = {f.name for f in dataclasses.fields(cls.config_cls)}
+    attack = cls(cls.config_cls.from_dict({k: v for k, v in CHEAP.items() if k in fields}))
+    picked = draw_windows(windows, np.arange(len(windows)), 8, np.random.default_rng(0))
+    obs = _observations(model, windows, "none", [[int(w)] for w in picked])
+    noise = torch.Generator().manual_seed(1000)
+    obs = [o.with_released({k: torch.randn(v.shape, generator=noise) for k, v in o.released.items()}) for o in obs]
+    recs = attack.run_batch(obs, generators=[torch.Generator().manual_seed(k) for k in range(len(obs))])
+    x, y = windows.batch(picked)
+    ref = Reference.build(windows, picked, np.setdiff1d(np.arange(len(windows)), picked), n_distractors=999)
+    x_hat = torch.stack([r.x_hat for r in recs]).numpy()  # 8 x (1, 6, T) -> (8, 1, 6, T)
+    y_hat = torch.stack([r.y_hat for r in recs]).numpy()  # 8 x (1, 2) -> (8, 1, 2)
+    found = score_setting(x_hat, y_hat, x.numpy()[:, None], y.numpy()[:, None], picked[:, None], windows, ref,
+                          threshold=0.7, null_shifts=4)
+    s = summarize(found, n_boot=200, rng=np.random.default_rng(0))
+    assert s["n"] == 8 and s["n_distractors_min"] > 500
+    assert found["identified"].sum() <= 1 and found["success"].sum() <= 1, name
+    assert (found["label_error"] <= 0.1).sum() <= 1, name  # the labels are not recovered either
+    assert abs(s["rs_excess"]) <= 0.05 and s["rs_excess_lo"] <= 0.0 <= s["rs_excess_hi"], name
+    assert s["identified_rec_lo"] <= s["identified_rec_null"] <= s["identified_rec_hi"], name
 
 
 def test_own_recording_windows_are_not_distractors_but_count_for_recording_identification(windows):

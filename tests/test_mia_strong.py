@@ -225,11 +225,18 @@ def test_the_bank_size_the_config_asks_for_is_the_one_the_attack_runs_on(name: s
     cfg = MiaRunConfig(attacks=(name,), loo_targets=6, n_boot=100, use_resid=False, queries=1, population=False)
     need = cfg.models_needed()[name]
 
-    def mia(m: int) -> float:
-        sig = dataclasses.replace(grouped(m=m, n_rec=60, per=3, queries=1, seed=3), aug_loss=None, pop_loss=None)
-        return run_mia(_bank(sig), cfg, seed=0).headline()["auc"]
+    def mia(m: int, delta: float = 0.1) -> dict:
+        sig = dataclasses.replace(grouped(m=m, n_rec=60, per=3, delta=delta, queries=1, seed=3), aug_loss=None,
+                                  pop_loss=None)
+        return run_mia(_bank(sig), cfg, seed=0).headline()
 
-    assert 0 <= mia(need) <= 1
+    # ...and at that size it works: a planted leak (members' log loss lower by 1.0, against a per-window
+    # noise sd of 0.3 and a recording difficulty sd of 1) is found, and no leak gives chance. Over data
+    # seeds 0-3 the leak's AUC was 0.73-0.79 for the loss and shadow attacks, 0.93-1.0 for the others;
+    # the null's 0.44-0.62, with intervals about +-0.05: tolerances 0.65 and 0.5 +- 0.15.
+    leak, null = mia(need, delta=1.0), mia(need, delta=0.0)
+    assert leak["auc"] > 0.65 and leak["auc_lo"] > 0.6, leak["auc"]
+    assert abs(null["auc"] - 0.5) < 0.15 and null["auc_lo"] <= 0.5 <= null["auc_hi"], null["auc"]
     # a bank of one model is refused by BankConfig itself: no attack runs without a shadow model
     refused = (f"MIA attack '{name}' needs a bank of at least {need} models" if need > 2 else
                "need the target and at least one shadow")

@@ -73,12 +73,27 @@ def test_per_sample_gradients_of_empty_batch() -> None:
         m.named_parameters(), grads.values(), strict=True))
 
 
-def test_double_backprop_works_for_gradient_inversion() -> None:
-    m = make()
-    x = torch.randn(1, 6, 200, requires_grad=True)
-    loss = per_example_loss(m(x), torch.zeros(1, 2)).sum()
-    gs = torch.autograd.grad(loss, list(m.parameters()), create_graph=True)
-    torch.autograd.grad(sum(g.square().sum() for g in gs), x)
+def test_double_backprop_equals_a_finite_difference_for_gradient_inversion() -> None:
+    """What gradient inversion differentiates: f(x) = ||d loss / d theta||^2 by x, through the parameter
+    gradient (create_graph). In float64 the autograd directional derivative equals the central
+    difference (f(x + hv) - f(x - hv)) / 2h, h = 1e-5, to rel 1e-6 (truncation error ~h^2); a
+    gradient path that autograd misses (a detach, a once-differentiable kernel) breaks it."""
+    m = make().double().train()  # train mode without DropPath draws, as the GIA observes
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(1, 6, 200, generator=g, dtype=torch.float64, requires_grad=True)
+    y = torch.randn(1, 2, generator=g, dtype=torch.float64)
+    v = torch.randn(x.shape, generator=g, dtype=torch.float64)
+
+    def f(x: torch.Tensor, create_graph: bool) -> torch.Tensor:
+        loss = per_example_loss(m(x), y).sum()
+        gs = torch.autograd.grad(loss, list(m.parameters()), create_graph=create_graph)
+        return sum(p.square().sum() for p in gs)
+
+    (gx,) = torch.autograd.grad(f(x, True), x)
+    h = 1e-5
+    fd = (f((x + h * v).detach(), False) - f((x - h * v).detach(), False)) / (2 * h)
+    assert float(gx.norm()) > 1.0  # not a vanishing gradient that any check would pass
+    assert float((gx * v).sum()) == pytest.approx(float(fd), rel=1e-6)
 
 
 def test_bad_config_names_the_value() -> None:

@@ -14,6 +14,7 @@ from scipy import stats
 from attacks.audit.bounds import VERDICTS, gdp_epsilon, gdp_mu_lower, max_certifiable_from_rates, verdict
 from attacks.audit.step import StepAuditConfig, _inputs, audit_step, choose_canary
 from core.errors import ConfigError
+from core.schema import PROVEN
 from defenses import DEFENSES, build_defense
 from defenses.accounting import gaussian_step_epsilon
 from defenses.base import Defense, TrainingPlan, has_closed_form
@@ -24,13 +25,7 @@ PLAN = TrainingPlan(dataset_size=1000, batch_size=50, steps=100, eps=1.0, delta=
 KS_LEVEL = 1e-3  # fast and replayed draws must not differ at this level (about 1 false alarm in 1000)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny tensors: intra-op threads only add overhead on a shared 2-core machine."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py: tiny tensors, one thread
 
 
 def pool(n: int = 1000, seed: int = 0) -> dict[str, torch.Tensor]:
@@ -164,6 +159,32 @@ def test_lowrank_defenses_are_violated_far_above_their_claim(name: str):
     res = audit_step(warm(make(name)), pool(), config=StepAuditConfig(n_trials=20_000, pilot_trials=2_000),
                      generator=gen(6))
     assert res.verdict == "violated" and res.eps_lb >= 2 * res.eps_claimed
+
+
+# sigma 405 (the accountant's calibration of eps 1 over 10,000 full-batch steps): a per-step claim of 0.0056
+LOUD = TrainingPlan(dataset_size=100, batch_size=100, steps=10_000, eps=1.0, delta=1e-5)
+
+
+def proven_closed_forms() -> list[str]:
+    """The defenses whose noise is calibrated to eps, that claim (eps,delta)-DP and have a closed-form
+    step audit: by capability. A claimed-but-unproven low-rank defense is left out on purpose: its
+    noise lives in the data's subspace, so it is violated at any noise level (the test above)."""
+    built = {name: build_defense(name, {}, LOUD) for name in sorted(DEFENSES) if DEFENSES[name].takes_eps}
+    return [name for name, d in built.items() if has_closed_form(d) and d.guarantee().kind == PROVEN]
+
+
+@pytest.mark.parametrize("name", proven_closed_forms())
+def test_null_overwhelming_noise_leaves_no_bound_and_no_violation(name: str):
+    """At sigma 405 the canary moves the statistic by 1/405 of its sd: the two worlds cannot be told
+    apart in 20,000 trials, so the Clopper-Pearson bound is 0 (tolerance 1e-3) and the claim stands."""
+    d = make(name)
+    loud = build_defense(name, {}, LOUD)
+    assert loud.per_step_claim() < 0.01 < d.per_step_claim()
+    res = audit_step(loud, pool(), config=StepAuditConfig(n_trials=20_000, pilot_trials=2_000, costly_trials=4_000,
+                                                          costly_pilot=1_000), generator=gen(0))
+    assert res.fast and res.eps_claimed == loud.per_step_claim()
+    assert res.eps_lb <= 1e-3 and res.eps_lb_gdp is not None and res.eps_lb_gdp <= 1e-3, (name, res.eps_lb)
+    assert res.verdict != "violated" and res.max_certifiable > 1.0  # the sample could have shown a violation
 
 
 def test_none_reaches_the_ceiling():

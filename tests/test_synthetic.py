@@ -1,8 +1,6 @@
 """Tests for the synthetic pedestrian IMU generator (targets/data/synthetic*.py)."""
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from scipy.integrate import cumulative_trapezoid
@@ -194,10 +192,12 @@ def test_config_validation_names_bad_value():
     assert SyntheticConfig.from_dict(SyntheticConfig().to_dict()) == SyntheticConfig()
 
 
-def test_generation_time_budget():
-    cfg = SyntheticConfig(n_subjects=12, recordings_per_subject=4, duration_s=120.0)
-    start = time.perf_counter()
-    recs = generate(cfg, rng=np.random.default_rng(0))
-    elapsed = time.perf_counter() - start
-    assert len(recs) == 48
-    assert elapsed < 30.0, elapsed  # about 2.5 s on one core; generous for loaded CI
+def test_generate_makes_every_subjects_recordings():
+    # (its speed is no test's business: a wall-clock bound fails on a loaded machine and passes a slow
+    # generator on a fast one; a speed target would be a ratio in bench/)
+    recs = generate(SyntheticConfig(n_subjects=12, recordings_per_subject=4, duration_s=10.0),
+                    rng=np.random.default_rng(0))
+    assert len(recs) == 48 and len({r.name for r in recs}) == 48
+    subjects = [r.subject for r in recs]
+    assert len(set(subjects)) == 12 and all(subjects.count(s) == 4 for s in set(subjects))
+    assert all(len(r.ts) == round(10.0 * RATE_HZ) for r in recs)

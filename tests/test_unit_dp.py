@@ -3,20 +3,21 @@
 unit, the guarantee in units, the step audit's unit pool, and gani-dp against a slow reference."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
+from helpers import pico_recipe, synthetic_windows
+from scipy import stats
 
 from attacks.audit.run import gradient_pool
 from attacks.bank import Recipe
 from core.cache import Cache
-from defenses import DEFENSES, DefenseSpec, TrainingPlan, build_defense
+from defenses import DEFENSES, TrainingPlan, build_defense
 from defenses.accounting import calibrate
 from defenses.base import UnitSampling
-from targets.data.synthetic import SyntheticConfig, generate
-from targets.data.windows import build_windows
 from targets.grads import group_means
-from targets.model import ModelConfig
 from targets.train import TrainConfig, make_plan, train_model
 from targets.units import draw_unit_windows, make_unit_plan, unit_ids
 
@@ -35,15 +36,12 @@ def rows(batch: int, seed: int = 0, scale: float = 1.0) -> dict[str, torch.Tenso
 
 @pytest.fixture(scope="module")
 def data():
-    recs = generate(SyntheticConfig(n_subjects=3, recordings_per_subject=2, duration_s=6.0),
-                    rng=np.random.default_rng(0))
-    windows = build_windows(recs, stride=40)
+    windows = synthetic_windows(3, 2, duration_s=6.0, stride=40)
     return windows, np.arange(len(windows))
 
 
 def recipe(defense: str, **settings) -> Recipe:
-    return Recipe(model_cfg=ModelConfig(variant="pico"), train_cfg=TrainConfig(epochs=1, batch_size=16),
-                  defense=DefenseSpec.builtin(defense, settings), eps=1.0, delta=1e-5, seed=5)
+    return pico_recipe(defense, epochs=1, **settings)
 
 
 # -- the pieces ----------------------------------------------------------------------------------
@@ -91,9 +89,11 @@ def test_one_whole_unit_moves_the_clipped_sum_by_at_most_c():
     assert float(diff.norm()) == pytest.approx(0.7, rel=1e-4)  # clipped to C, no more
 
 
-def test_user_level_training_samples_units_and_claims_them(data):
-    windows, idx = data
-    r = recipe("dpsgd-user", units_per_step=3, windows_per_unit=2)
+def test_user_level_training_samples_units_and_claims_them():
+    # 24 recordings of 4 windows, 12 units a step: Poisson sampling at rate 1/2, 16 steps
+    windows = synthetic_windows(8, 3, duration_s=5.0, stride=200)
+    idx = np.arange(len(windows))
+    r = dataclasses.replace(recipe("dpsgd-user"), train_cfg=TrainConfig(epochs=1, batch_size=6))
     seen: list[int] = []
     cls = DEFENSES["dpsgd-user"]
 
@@ -104,13 +104,21 @@ def test_user_level_training_samples_units_and_claims_them(data):
 
     trained = train_model(model_cfg=r.model_cfg, train_cfg=r.train_cfg, windows=windows, train_idx=idx,
                           val_idx=idx[:8], defense_factory=lambda plan: Counting(cls.config_cls(
-                              units_per_step=3, windows_per_unit=2), plan),
+                              units_per_step=12, windows_per_unit=1), plan),
                           eps=1.0, delta=1e-5, seed=1, cache=Cache(None))
     plan = trained.plan
-    assert plan.unit == "recording" and plan.dataset_size == 6 and plan.batch_size == 3
-    assert plan.steps == make_plan(r.train_cfg, n_train=len(idx), eps=1.0, delta=1e-5).steps
-    assert len(seen) == plan.steps and max(seen) <= 6
-    assert np.mean(seen) == pytest.approx(3.0, abs=3 * np.sqrt(6 * 0.25 / len(seen)) + 0.5)  # Binomial(6, 1/2)
+    assert plan.unit == "recording" and plan.dataset_size == 24 and plan.batch_size == 12
+    assert plan.steps == make_plan(r.train_cfg, n_train=len(idx), eps=1.0, delta=1e-5).steps == len(seen) == 16
+    # Each step includes each of the 24 units with probability q = 1/2, independently (seed fixed): the
+    # total over the 16 steps is Binomial(384, 1/2), inside its central 99.9% interval (about 192 +- 32;
+    # a rate of 0.35 would be centred at 134). A step's count is Binomial(24, 1/2), variance 6: the
+    # steps' sample variance lies in its 99.9% chi-square interval (15 dof), about [1.2, 15.9], where
+    # a fixed-size draw of 12 units a step (variance 0) does not.
+    lo, hi = stats.binom.interval(0.999, 24 * len(seen), 0.5)
+    assert lo <= sum(seen) <= hi, (sum(seen), lo, hi)
+    dof = len(seen) - 1
+    var_lo, var_hi = (6.0 * stats.chi2.ppf(a, dof) / dof for a in (0.0005, 0.9995))
+    assert var_lo <= np.var(seen, ddof=1) <= var_hi, (np.var(seen, ddof=1), var_lo, var_hi)
     g = trained.defense.guarantee()
     assert g.kind == "(eps,delta)-DP" and g.privacy_unit == "recording" and g.sampler == "poisson"
     sigma, eps = calibrate(who="t", eps=1.0, delta=1e-5, sample_rate=0.5, steps=plan.steps, accountant="rdp",

@@ -6,29 +6,23 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from helpers import pico_recipe, synthetic_windows
 
 from attacks.audit.one_run import best_score_and_guesses
 from attacks.audit.whitebox import DiracCanaries, choose_cells, white_box_one_run
-from attacks.bank import Recipe
 from core.cache import Cache
-from defenses import DefenseSpec, TrainingPlan, build_defense
-from targets.data.synthetic import SyntheticConfig, generate
-from targets.data.windows import build_windows
+from defenses import TrainingPlan, build_defense
 from targets.model import ModelConfig, build_model
-from targets.train import TrainConfig, train_model
+from targets.train import train_model
 
 
 @pytest.fixture(scope="module")
 def data():
-    recs = generate(SyntheticConfig(n_subjects=2, recordings_per_subject=2, duration_s=14.0),
-                    rng=np.random.default_rng(0))
-    windows = build_windows(recs, stride=40)
+    windows = synthetic_windows(2, 2, duration_s=14.0, stride=40)
     return windows, np.arange(len(windows))
 
 
-def recipe(defense: str, **settings) -> Recipe:
-    return Recipe(model_cfg=ModelConfig(variant="pico"), train_cfg=TrainConfig(epochs=2, batch_size=16),
-                  defense=DefenseSpec.builtin(defense, settings), eps=1.0, delta=1e-5, seed=5)
+recipe = pico_recipe  # tests/helpers.py: pico, batch 16, two epochs
 
 
 def test_cells_use_distinct_rows_and_columns(data):
