@@ -2,7 +2,6 @@
 tasks run, an absent GPU is bad input, and a CPU run keeps the cache keys it had before devices."""
 from __future__ import annotations
 
-import csv
 import json
 import os
 import sys
@@ -11,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers import table
 
 import run_audit
 from attacks.bank import Recipe
@@ -184,7 +184,11 @@ def test_device_is_written_resolved_into_config_json(tmp_path: Path) -> None:
 
 
 HERE = Path(__file__).resolve().parent  # Ray workers import the project and this module
-ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install -e '.[ray]')")
+try:
+    import ray
+except ImportError:  # only the tests that need Ray skip; the local backend and the device tests run
+    ray = None
+needs_ray = pytest.mark.skipif(ray is None, reason="the ray extra is not installed (pip install -e '.[ray]')")
 
 
 @pytest.fixture(scope="module")
@@ -195,6 +199,7 @@ def local_ray():
     ray.shutdown()
 
 
+@needs_ray
 def test_ray_map_keeps_item_order_and_the_error_type(local_ray) -> None:
     backend = build_backend(BackendConfig(backend="ray"))
     out = backend.map(_task, 3, [5, 1, 4, 2], workers=1)
@@ -207,6 +212,7 @@ def test_ray_map_keeps_item_order_and_the_error_type(local_ray) -> None:
     assert ray.is_initialized()
 
 
+@needs_ray
 def test_ray_cancels_pending_tasks_when_the_caller_stops(local_ray, tmp_path: Path) -> None:
     """What Ctrl-C does: the interrupt leaves the iteration, and the tasks still pending are cancelled."""
     backend = build_backend(BackendConfig(backend="ray"))
@@ -217,14 +223,7 @@ def test_ray_cancels_pending_tasks_when_the_caller_stops(local_ray, tmp_path: Pa
     assert (tmp_path / "0.0").exists() and not (tmp_path / "4.0").exists()
 
 
-def _table(out: Path) -> list[dict]:
-    with open(out / "table.csv") as fh:
-        rows = list(csv.DictReader(fh))
-    for r in rows:
-        r.pop("wall_s")
-    return rows
-
-
+@needs_ray
 def test_smoke_table_is_the_same_under_ray_and_local(tmp_path: Path, local_ray) -> None:
     """Two jobs as Ray tasks, their bank trainings and GIA jobs as nested tasks, on a 2-CPU local Ray."""
     # GIA and the step audit need no shadow models (MIA's signals use the same prediction code as utility)
@@ -236,7 +235,7 @@ def test_smoke_table_is_the_same_under_ray_and_local(tmp_path: Path, local_ray) 
     # a Ray job's own phases get the local run's thread count, so float reductions run in the same order
     assert run_audit.main([*args, "--backend", "ray", "--set", f"compute.job_cpus={torch.get_num_threads()}",
                            "--out", str(tmp_path / "ray"), "--cache", str(tmp_path / "c2")]) == 0
-    local, on_ray = _table(tmp_path / "local"), _table(tmp_path / "ray")
+    local, on_ray = (table(tmp_path / name, drop=("wall_s",)) for name in ("local", "ray"))
     assert [r["defense"] for r in on_ray] == ["none", "dpsgd"]
     assert on_ray == local
     cfg = json.loads((tmp_path / "ray" / "config.json").read_text())

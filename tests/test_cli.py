@@ -1,7 +1,6 @@
 """End-to-end CLI behaviour: exit codes, refused input leaves nothing behind, a smoke run's files."""
 from __future__ import annotations
 
-import csv
 import json
 import shutil
 from pathlib import Path
@@ -9,22 +8,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 from formats import walking_motion, write_ronin_dataset, write_ronin_motion
+from helpers import smoke, table
 from light import LIGHT_GIA
 
 import run_audit
 from attacks.audit.bounds import VERDICTS
-from core.schema import CLIPPING
+from core.schema import CLIPPING, TRA
 from defenses import DEFENSES, TrainingPlan
 from reports.columns import views
 
 PLAN = TrainingPlan(dataset_size=100, batch_size=10, steps=10, eps=1.0, delta=1e-5)
-
-
-def run(tmp_path: Path, *args: str) -> tuple[int, Path]:
-    out = tmp_path / "run"
-    code = run_audit.main(["--profile", "smoke", "--quiet", "--out", str(out),
-                           "--cache", str(tmp_path / "cache"), *args])
-    return code, out
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +25,7 @@ def none_run(tmp_path_factory) -> Path:
     """One cold smoke run of `none` (the run folder and its cache), trained once for the tests that
     start from it; each test works on its own copy."""
     base = tmp_path_factory.mktemp("none-run")
-    assert run(base, "--defense", "none", *LIGHT_GIA)[0] == 0
+    assert smoke(base, "--defense", "none", *LIGHT_GIA)[0] == 0
     return base
 
 
@@ -61,7 +54,7 @@ def copy_of(src: Path, tmp_path: Path) -> Path:
     (["--defense", "none,dpsgd,none"], "repeats none; give each once"),
 ])
 def test_bad_input_exits_2_and_writes_nothing(tmp_path: Path, capsys, args: list[str], message: str) -> None:
-    code, out = run(tmp_path, *args)
+    code, out = smoke(tmp_path, *args)
     err = capsys.readouterr().err
     assert code == 2
     assert message in err and err.startswith("error: ") and err.count("\n") == 1
@@ -72,7 +65,7 @@ def test_malformed_ronin_file_exits_2(tmp_path: Path, capsys) -> None:
     root = tmp_path / "ronin"
     write_ronin_dataset(root, n_sequences=3, seconds=3.0)
     write_ronin_motion(root / "a009_1", walking_motion(3.0, seed=9), omit_keys=["synced/game_rv"])
-    code, out = run(tmp_path, "--data", f"ronin:{root}")
+    code, out = smoke(tmp_path, "--data", f"ronin:{root}")
     err = capsys.readouterr().err
     assert code == 2 and "a009_1" in err and "game_rv" in err
     assert not out.exists()
@@ -82,22 +75,28 @@ def test_smoke_run_writes_config_first_and_every_table(tmp_path: Path, capsys, n
     out = copy_of(none_run, tmp_path)
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["profile"] == "smoke" and cfg["run"]["defenses"] == ["none"]
-    with open(out / "table.csv") as fh:
-        rows = list(csv.DictReader(fh))
+    rows = table(out)
     columns = list(views().columns)
     assert list(rows[0])[: len(columns)] == columns
     assert rows[0]["defense"] == "none" and rows[0]["guarantee"] == "none"
     ate, naive = float(rows[0]["ate"]), float(rows[0]["ate_naive"])
     assert np.isfinite(ate) and ate > 0 and naive > 0
     assert 0.0 <= float(rows[0]["mia_success"]) <= 1.0 and 0.0 <= float(rows[0]["mia_auc"]) <= 1.0
-    for col in ("gia_similarity", "gia_success", "tra_success", "tra_advantage"):
-        assert 0.0 <= float(rows[0][col]) <= 1.0 or col == "tra_advantage"
+    for col in ("gia_similarity", "gia_success", "tra_success"):
+        assert 0.0 <= float(rows[0][col]) <= 1.0, col
+    # tra_advantage is a difference of two rates (members' success minus non-members'), so 0.0 or a
+    # negative value is legitimate: it lies in [-1, 1], inside its interval, and is exactly the
+    # difference of the two success rates the run wrote (every pair has one segment of each)
+    adv, lo, hi = (float(rows[0][c]) for c in ("tra_advantage", "tra_advantage_lo", "tra_advantage_hi"))
+    assert -1.0 <= lo <= adv <= hi <= 1.0, (lo, adv, hi)
     assert rows[0]["verdict_step"] == "n/a" and rows[0]["eps_claimed"] == ""  # no claim, no verdict
     assert float(rows[0]["eps_lb_step"]) > 0  # the non-private release is audited all the same
     assert {p.name for p in out.glob("*.png")} >= {"roc-none.png", "gia-none.png", "tra-none.png"}
     lines = (out / "results.jsonl").read_text().splitlines()
     assert all(set(json.loads(x)) >= {"defense", "metric", "value", "component"} for x in lines)
     numbers = {(r["component"], r["metric"]): r["value"] for r in map(json.loads, lines)}
+    assert numbers[(TRA, "advantage")] == pytest.approx(numbers[(TRA, "success")] - numbers[(TRA, "success_nonmember")])
+    assert adv == pytest.approx(numbers[(TRA, "advantage")], abs=1e-6)  # the table shows that number
     # every column's (component, metric) is produced under the schema's spelling (a producer that drifted
     # from core/schema.py would leave its column empty); only `diverged` is absent from a run that trained,
     # and the clipping columns from a defense that clips nothing (tests/test_clipping.py has them filled)
@@ -112,7 +111,7 @@ def test_smoke_run_writes_config_first_and_every_table(tmp_path: Path, capsys, n
     assert within <= numbers[("run", "wall_s")] <= within + 5.0  # the breakdown covers the row
     assert numbers[("audit.step", "wall_s")] + numbers[("audit.onerun", "wall_s")] <= phases["time_audit_s"]
     assert "\\toprule" in (out / "table.tex").read_text()
-    first = (out / "table.csv").read_text()
+    first = table(out, drop=("wall_s",))
     # a re-run with a second seed reuses seed 0's finished job, and the table gets mean and std
     capsys.readouterr()
     assert run_audit.main(["--profile", "smoke", "--out", str(out), "--cache", str(tmp_path / "cache"),
@@ -130,8 +129,7 @@ def test_smoke_run_writes_config_first_and_every_table(tmp_path: Path, capsys, n
     assert {(r["seed"], r["value"]) for r in reused if r["metric"] == "job_from_cache"} == {(0, 1.0), (1, 0.0)}
     n_models = cfg["bank"]["n_models"]
     assert [r["value"] for r in reused if r["metric"] == "models_from_cache" and r["seed"] == 1] == [0.0]
-    with open(out / "table.csv") as fh:
-        (row,) = list(csv.DictReader(fh))
+    (row,) = table(out)
     assert row["seeds"] == "2" and float(row["ate_std"]) > 0
     seed0 = [json.loads(x) for x in lines]
     assert [r for r in reused if r["seed"] == 0 and r["metric"] != "job_from_cache"] == \
@@ -139,16 +137,16 @@ def test_smoke_run_writes_config_first_and_every_table(tmp_path: Path, capsys, n
     # without the finished-job cache, the models still come from the model cache: same numbers
     for f in (tmp_path / "cache" / "job").glob("*.pt"):
         f.unlink()
-    assert run(tmp_path, "--defense", "none", *LIGHT_GIA)[0] == 0
+    assert smoke(tmp_path, "--defense", "none", *LIGHT_GIA)[0] == 0
     again = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
     assert any(r["metric"] == "models_from_cache" and r["value"] == n_models for r in again)
-    assert _without_wall((out / "table.csv").read_text()) == _without_wall(first)
+    assert table(out, drop=("wall_s",)) == first
 
 
 def test_report_only_and_the_ci_gate(tmp_path: Path, capsys, none_run: Path) -> None:
     baseline = tmp_path / "baseline.json"
     copy_of(none_run, tmp_path)  # the job comes from the copied cache
-    code, out = run(tmp_path, "--defense", "none", *LIGHT_GIA, "--write-baseline", str(baseline))
+    code, out = smoke(tmp_path, "--defense", "none", *LIGHT_GIA, "--write-baseline", str(baseline))
     assert code == 0 and json.loads(baseline.read_text())["profile"] == "smoke"
     tables = {name: (out / name).read_bytes() for name in ("table.csv", "table.tex", "table.md")}
     for f in [*out.glob("table.*"), *out.glob("*.png")]:
@@ -159,7 +157,7 @@ def test_report_only_and_the_ci_gate(tmp_path: Path, capsys, none_run: Path) -> 
     assert {"roc-none.png", "gia-none.png", "tra-none.png", "trajectory-none.png"} <= pngs
     capsys.readouterr()
     # the gate passes on the baseline's own run, whether re-run from the cache or re-reported
-    assert run(tmp_path, "--defense", "none", *LIGHT_GIA, "--check", str(baseline))[0] == 0
+    assert smoke(tmp_path, "--defense", "none", *LIGHT_GIA, "--check", str(baseline))[0] == 0
     assert "check passed" in capsys.readouterr().out
     # ... and fails on a doctored run whose membership attack is stronger
     doctored = tmp_path / "doctored"
@@ -182,22 +180,14 @@ def test_report_only_and_the_ci_gate(tmp_path: Path, capsys, none_run: Path) -> 
     assert run_audit.main(["--report-only", str(tmp_path / "nowhere"), "--quiet"]) == 2
 
 
-def _without_wall(text: str) -> list[dict]:
-    rows = list(csv.DictReader(text.splitlines()))
-    for r in rows:
-        r.pop("wall_s")
-    return rows
-
-
 @pytest.mark.parametrize("defense", sorted(set(DEFENSES) - {"none"}))
 def test_every_defense_runs_on_smoke(tmp_path: Path, defense: str) -> None:
     # MIA (200 bootstrap resamples) and both audits, one epoch; GIA and TRA run for every defense in
     # the smoke gate of .ci/run
-    code, out = run(tmp_path, "--defense", defense, "--eps", "1.0", "--attacks", "mia,audit",
+    code, out = smoke(tmp_path, "--defense", defense, "--eps", "1.0", "--attacks", "mia,audit",
                     "--set", "train.epochs=1", "--set", "mia.n_boot=200")
     assert code == 0
-    with open(out / "table.csv") as fh:
-        (row,) = list(csv.DictReader(fh))
+    (row,) = table(out)
     assert row["defense"] == defense and float(row["eps_target"]) == 1.0
     assert row["guarantee"] in {"(eps,delta)-DP", "claimed (unproven)"}
     unit = DEFENSES[defense](DEFENSES[defense].config_cls(), PLAN).unit_sampling()

@@ -4,15 +4,14 @@ initial weights; the table, the notes and the plots mark it; an attack family wh
 leaves the rest of the row standing."""
 from __future__ import annotations
 
-import csv
 import json
 import pickle
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import smoke, table
 
-import run_audit
 from attacks.bank import bank_diverged
 from core import schema
 from core.errors import TrainingDiverged
@@ -27,17 +26,6 @@ LIGHT = ("--shadows", "2", "--set", 'mia.attacks=["loss"]', "--set", "audit.oner
 
 
 pytestmark = pytest.mark.usefixtures("builtin_registry")  # tests/conftest.py
-
-
-def smoke(tmp_path: Path, *args: str) -> tuple[int, Path]:
-    out = tmp_path / "run"
-    return run_audit.main(["--profile", "smoke", "--quiet", "--out", str(out), "--cache", str(tmp_path / "cache"),
-                           *args]), out
-
-
-def table(out: Path) -> list[dict[str, str]]:
-    with open(out / "table.csv") as fh:
-        return list(csv.DictReader(fh))
 
 
 def test_the_error_keeps_where_it_diverged_across_processes() -> None:

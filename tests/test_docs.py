@@ -9,8 +9,6 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[1]
 CITATION = re.compile(r"docs/([a-z_-]+\.md)(?:[`'\")]*\s*,?\s*sections?\s+([0-9.]+(?:\s*(?:-|and|,)\s*[0-9.]+)*))?")
 FOREIGN = re.compile(r"DESIGN\.md|reference/[a-z-]+\.md|\breference (?:section )?[0-9]")
@@ -65,19 +63,25 @@ def test_a_missing_section_is_found(tmp_path: Path) -> None:
     assert headings(doc) == {"1", "1.2"}
 
 
-@pytest.mark.parametrize("path", sources(), ids=lambda p: str(p.relative_to(ROOT)))
-def test_every_docs_citation_resolves(path: Path) -> None:
-    text = path.read_text(encoding="utf-8")
-    for name, sections in citations(text):
-        doc = ROOT / "docs" / name
-        assert doc.is_file(), f"{path.relative_to(ROOT)} cites docs/{name}, which does not exist"
-        missing = sorted(set(sections) - headings(doc))
-        assert not missing, f"{path.relative_to(ROOT)} cites docs/{name} section(s) {missing}, not headings there"
+def test_every_docs_citation_resolves() -> None:
+    """Every file's citations, each unresolved one named in the one failure message."""
+    bad = []
+    for path in sources():
+        for name, sections in citations(path.read_text(encoding="utf-8")):
+            doc = ROOT / "docs" / name
+            if not doc.is_file():
+                bad.append(f"{path.relative_to(ROOT)} cites docs/{name}, which does not exist")
+            elif missing := sorted(set(sections) - headings(doc)):
+                bad.append(f"{path.relative_to(ROOT)} cites docs/{name} section(s) {missing}, not headings there")
+    assert not bad, "\n".join(bad)
 
 
-@pytest.mark.parametrize("path", sources(), ids=lambda p: str(p.relative_to(ROOT)))
-def test_no_citation_of_documents_outside_the_repository(path: Path) -> None:
-    if path.name == "test_docs.py":
-        return  # this file names the patterns it forbids
-    found = FOREIGN.findall(path.read_text(encoding="utf-8"))
-    assert not found, f"{path.relative_to(ROOT)} cites {found}: not in this repository"
+def test_no_citation_of_documents_outside_the_repository() -> None:
+    """No file cites a document outside the repository; every offending file is named."""
+    bad = []
+    for path in sources():
+        if path.name == "test_docs.py":
+            continue  # this file names the patterns it forbids
+        if found := FOREIGN.findall(path.read_text(encoding="utf-8")):
+            bad.append(f"{path.relative_to(ROOT)} cites {found}: not in this repository")
+    assert not bad, "\n".join(bad)

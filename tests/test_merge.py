@@ -3,11 +3,11 @@ in parts is reported as one table and one set of eps plots; different settings, 
 several folders without --out are bad input."""
 from __future__ import annotations
 
-import csv
 import json
 from pathlib import Path
 
 import pytest
+from helpers import table
 
 import run_audit
 from core import schema
@@ -30,11 +30,6 @@ def finished_run(folder: Path, defenses: str, eps: str, *extra: str) -> Path:
                      for (c, m), v in zip(SOURCES, values, strict=True)]
     write_rows(folder / "results.jsonl", rows)
     return folder
-
-
-def table(out: Path) -> list[dict[str, str]]:
-    with open(out / "table.csv") as fh:
-        return list(csv.DictReader(fh))
 
 
 def test_parts_of_a_grid_merge_into_one_run(tmp_path: Path) -> None:

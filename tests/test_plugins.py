@@ -4,7 +4,6 @@ run's Catalog (never into `DEFENSES`) and carried as specs a fresh process rebui
 inversion picks a plug-in's headline attack by its declared capabilities."""
 from __future__ import annotations
 
-import csv
 import pickle
 import re
 import subprocess
@@ -13,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers import smoke, table
 from light import LIGHT_GIA
 
 import run_audit
@@ -36,18 +36,6 @@ def example_file(tmp_path: Path) -> Path:
     path = tmp_path / "layer_clip.py"
     path.write_text(code)
     return path
-
-
-def smoke(tmp_path: Path, *args: str) -> tuple[int, Path]:
-    out = tmp_path / "run"
-    code = run_audit.main(["--profile", "smoke", "--quiet", "--out", str(out), "--cache", str(tmp_path / "cache"),
-                           *args])
-    return code, out
-
-
-def table(out: Path) -> list[dict[str, str]]:
-    with open(out / "table.csv") as fh:
-        return list(csv.DictReader(fh))
 
 
 def test_the_documented_example_runs_as_written_with_every_column(tmp_path: Path) -> None:
