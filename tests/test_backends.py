@@ -62,6 +62,7 @@ def test_backend_config_names_the_bad_value() -> None:
     assert set(BACKENDS) == {"local", "ray"}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("workers", [1, 2])
 def test_local_map_keeps_item_order(workers: int) -> None:
     backend = build_backend(BackendConfig())
@@ -85,6 +86,7 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+@pytest.mark.slow
 def test_local_pool_serves_later_maps_with_their_own_context() -> None:
     """One pool per (workers, threads) until close: the second map's tasks see the second context,
     in the same worker processes; close shuts them down."""
@@ -103,6 +105,7 @@ def test_local_pool_serves_later_maps_with_their_own_context() -> None:
     assert not any(_pid_alive(p) for p in pids)
 
 
+@pytest.mark.slow
 def test_local_pool_is_terminated_when_the_caller_stops(tmp_path: Path) -> None:
     """What Ctrl-C does locally: leaving the iteration terminates the pool, so the task still running
     never finishes, and the next map gets a fresh pool."""
@@ -117,6 +120,7 @@ def test_local_pool_is_terminated_when_the_caller_stops(tmp_path: Path) -> None:
     backend.close()
 
 
+@pytest.mark.slow
 def test_a_task_runs_inline_only_on_the_threads_it_asks_for() -> None:
     """A task's numbers depend on its thread count; this process's is never changed for a task (it
     would turn MKL's dynamic threading off), so a task asking for another count runs in a worker."""
@@ -174,6 +178,7 @@ def test_cpu_keeps_the_keys_and_another_device_changes_them() -> None:
     assert recipe.key() != Recipe(**{**recipe.__dict__, "device": "cuda:0"}).key()
 
 
+@pytest.mark.slow
 def test_device_is_written_resolved_into_config_json(tmp_path: Path) -> None:
     out = tmp_path / "run"
     assert run_audit.main(["--profile", "smoke", "--quiet", "--device", "auto", "--defense", "none",
@@ -199,6 +204,7 @@ def local_ray():
     ray.shutdown()
 
 
+@pytest.mark.slow
 @needs_ray
 def test_ray_map_keeps_item_order_and_the_error_type(local_ray) -> None:
     backend = build_backend(BackendConfig(backend="ray"))
@@ -212,6 +218,7 @@ def test_ray_map_keeps_item_order_and_the_error_type(local_ray) -> None:
     assert ray.is_initialized()
 
 
+@pytest.mark.slow
 @needs_ray
 def test_ray_cancels_pending_tasks_when_the_caller_stops(local_ray, tmp_path: Path) -> None:
     """What Ctrl-C does: the interrupt leaves the iteration, and the tasks still pending are cancelled."""
@@ -223,6 +230,7 @@ def test_ray_cancels_pending_tasks_when_the_caller_stops(local_ray, tmp_path: Pa
     assert (tmp_path / "0.0").exists() and not (tmp_path / "4.0").exists()
 
 
+@pytest.mark.slow
 @needs_ray
 def test_smoke_table_is_the_same_under_ray_and_local(tmp_path: Path, local_ray) -> None:
     """Two jobs as Ray tasks, their bank trainings and GIA jobs as nested tasks, on a 2-CPU local Ray."""

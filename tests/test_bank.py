@@ -36,6 +36,7 @@ def states(models):
     return [{k: v.clone() for k, v in m.model.state_dict().items()} for m in models]
 
 
+@pytest.mark.slow
 def test_parallel_bank_equals_sequential_and_is_cached(setup, tmp_path: Path) -> None:
     windows, splits, recipe, val = setup
     seq = train_bank(recipe, windows, splits, val, cfg=BankConfig(n_models=3, workers=1),
@@ -53,6 +54,7 @@ def test_parallel_bank_equals_sequential_and_is_cached(setup, tmp_path: Path) ->
     assert all(m.from_cache for m in again) and not any(m.from_cache for m in seq)
 
 
+@pytest.mark.slow
 def test_a_resumed_bank_retrains_the_missing_model_exactly(setup, tmp_path: Path) -> None:
     """One model missing trains on one thread too, though this process may run on more."""
     windows, splits, recipe, val = setup
@@ -89,6 +91,7 @@ def test_signals_are_each_models_loss_on_each_pool_window(setup, tmp_path: Path)
     assert sig.aug_loss is None and sig.pop_loss is None
 
 
+@pytest.mark.slow
 def test_yaw_queries_and_population_signals(setup, tmp_path: Path) -> None:
     windows, splits, recipe, val = setup
     cache = Cache(tmp_path)

@@ -35,6 +35,7 @@ def test_a_canary_is_its_source_window_with_the_given_label(data):
     assert 0.5 <= speed.min() and speed.max() <= 2.0
 
 
+@pytest.mark.slow
 def test_every_canary_is_scored_and_the_outcome_is_cached(data, tmp_path):
     windows, train, held = data
     cache = Cache(tmp_path)
@@ -49,6 +50,7 @@ def test_every_canary_is_scored_and_the_outcome_is_cached(data, tmp_path):
     assert 0.0 <= row["eps_lb"] <= row["max_certifiable"]
 
 
+@pytest.mark.slow
 def test_overwhelming_noise_gives_no_bound(data):
     """The null test: a release that is all noise carries no membership, so the bound is 0 and a
     proven claim is never refuted."""

@@ -71,6 +71,7 @@ def test_malformed_ronin_file_exits_2(tmp_path: Path, capsys) -> None:
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_smoke_run_writes_config_first_and_every_table(tmp_path: Path, capsys, none_run: Path) -> None:
     out = copy_of(none_run, tmp_path)
     cfg = json.loads((out / "config.json").read_text())
@@ -143,6 +144,7 @@ def test_smoke_run_writes_config_first_and_every_table(tmp_path: Path, capsys, n
     assert table(out, drop=("wall_s",)) == first
 
 
+@pytest.mark.slow
 def test_report_only_and_the_ci_gate(tmp_path: Path, capsys, none_run: Path) -> None:
     baseline = tmp_path / "baseline.json"
     copy_of(none_run, tmp_path)  # the job comes from the copied cache
@@ -180,6 +182,7 @@ def test_report_only_and_the_ci_gate(tmp_path: Path, capsys, none_run: Path) -> 
     assert run_audit.main(["--report-only", str(tmp_path / "nowhere"), "--quiet"]) == 2
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("defense", sorted(set(DEFENSES) - {"none"}))
 def test_every_defense_runs_on_smoke(tmp_path: Path, defense: str) -> None:
     # MIA (200 bootstrap resamples) and both audits, one epoch; GIA and TRA run for every defense in

@@ -44,6 +44,7 @@ def test_the_bank_error_is_led_by_the_lowest_numbered_model() -> None:
     assert bank_diverged(failed[1:], 8).where == "shadow 5 at epoch 1, step 2 (loss nan)"
 
 
+@pytest.mark.slow
 def test_a_diverged_bank_is_a_row_with_its_claim_and_step_audit(tmp_path: Path, capsys) -> None:
     code, out = smoke(tmp_path, "--plugin", str(PLUGIN), "--defense", "diverging-dpsgd", "--eps", "1",
                       "--attacks", "mia,audit", *LIGHT)
@@ -68,6 +69,7 @@ def test_a_diverged_bank_is_a_row_with_its_claim_and_step_audit(tmp_path: Path, 
     assert [r["value"] for r in rows if (r["component"], r["metric"]) == schema.JOB_FROM_CACHE] == [1.0]
 
 
+@pytest.mark.slow
 def test_a_family_whose_own_model_diverges_leaves_the_rest_of_the_row(tmp_path: Path, monkeypatch) -> None:
     def diverges(bank, cfg):
         raise TrainingDiverged("boom", "audit", 2, 9, float("nan"))

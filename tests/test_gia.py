@@ -85,6 +85,7 @@ def test_mean_label_projection_restores_a_common_shift():
 
 
 # -- the optimization attacks --------------------------------------------------------------------------
+@pytest.mark.slow
 def test_invertgrad_reconstructs_one_window_of_an_untrained_model(windows, model):
     x, y = windows.batch(np.array([5]))
     obs, _ = observe(model, defense("none"), x, y, generator=torch.Generator().manual_seed(1))

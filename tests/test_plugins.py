@@ -38,6 +38,7 @@ def example_file(tmp_path: Path) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_the_documented_example_runs_as_written_with_every_column(tmp_path: Path) -> None:
     code, out = smoke(tmp_path, "--plugin", str(example_file(tmp_path)), "--defense", "layerclip", "--eps", "1",
                       *LIGHT_GIA)
@@ -51,6 +52,7 @@ def test_the_documented_example_runs_as_written_with_every_column(tmp_path: Path
     assert float(row["eps_lb_step_max"]) > 8.0 > float(row["eps_step_claimed"])
 
 
+@pytest.mark.slow
 def test_a_release_with_too_little_noise_is_caught_as_violated(tmp_path: Path) -> None:
     catalog = load_plugins([str(PLUGINS / "broken_dpsgd.py")])
     (name,) = catalog.plugin_names

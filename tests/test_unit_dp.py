@@ -133,8 +133,9 @@ def test_a_window_plan_makes_every_window_a_unit():
     assert build_defense("dpsgd", {}, PLAN).unit_sampling() is None
 
 
-def test_a_window_plan_serialises_as_before_units_existed():
-    assert "unit" not in PLAN.to_dict()
+def test_a_plan_serialises_every_field_and_round_trips():
+    # no field is hidden for old cache keys: the cache's format version separates old entries
+    assert PLAN.to_dict()["unit"] == "window" and TrainingPlan.from_dict(PLAN.to_dict()) == PLAN
     steps = make_plan(TrainConfig(epochs=2, batch_size=16), n_train=100, eps=1.0, delta=1e-5).steps
     unit_plan = make_unit_plan(UnitSampling(unit="subject", units_per_step=4, windows_per_unit=3), steps=steps,
                                n_units=3, eps=1.0, delta=1e-5)
@@ -142,6 +143,7 @@ def test_a_window_plan_serialises_as_before_units_existed():
     assert TrainingPlan.from_dict(unit_plan.to_dict()) == unit_plan
 
 
+@pytest.mark.slow
 def test_step_audit_pool_has_one_row_per_unit(data):
     windows, idx = data
     r = recipe("dpsgd-user", units_per_step=2, windows_per_unit=3)

@@ -25,6 +25,7 @@ def data():
 recipe = pico_recipe  # tests/helpers.py: pico, batch 16, two epochs
 
 
+@pytest.mark.slow
 def test_cells_use_distinct_rows_and_columns(data):
     windows, idx = data
     plan = TrainingPlan(dataset_size=len(idx), batch_size=16, steps=10, eps=1.0, delta=1e-5)
@@ -39,6 +40,7 @@ def test_cells_use_distinct_rows_and_columns(data):
         assert len({r for r, _ in rows_cols}) == len(rows_cols) == len({c for _, c in rows_cols})
 
 
+@pytest.mark.slow
 def test_noise_free_release_separates_the_included_canaries(data):
     windows, idx = data
     out = white_box_one_run(recipe("none"), windows, idx, idx[:8], m=60, norm=None,
@@ -50,6 +52,7 @@ def test_noise_free_release_separates_the_included_canaries(data):
     assert res.eps_lb > 0.5 and res.holdout.v == res.holdout.r  # every guess right
 
 
+@pytest.mark.slow
 def test_overwhelming_noise_gives_chance(data):
     windows, idx = data
     r = recipe("dpsgd", noise_multiplier=1e4)
@@ -58,6 +61,7 @@ def test_overwhelming_noise_gives_chance(data):
     assert res.eps_lb == 0.0 and out.claim is not None
 
 
+@pytest.mark.slow
 def test_a_probe_adds_examples_to_training_and_sees_every_release(data):
     windows, idx = data
     r = recipe("none")
