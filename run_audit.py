@@ -225,10 +225,10 @@ def _argv(argv: list[str] | None) -> list[str]:
     return list(sys.argv[1:] if argv is None else argv)
 
 
-def resolve_command(argv: list[str]) -> dict[str, Any]:
+def resolve_command(argv: list[str]) -> AuditConfig:
     """The config a recorded command would run with today's code and profiles (a kept folder's
     settings are compared with it)."""
-    return load_config(build_parser().parse_args(argv)).to_dict()
+    return load_config(build_parser().parse_args(argv))
 
 
 def write_notes(args: argparse.Namespace) -> int:

@@ -17,31 +17,15 @@ from typing import Any
 from core.errors import InputError
 from core.results import read_rows
 from defenses import BUILTIN
+from pipeline.config import AuditConfig
+from pipeline.run import read_config, settings_differ
 from reports.columns import glossary_markdown
 from reports.notes import KeptFolder, block_specs, folder_notes, index_markdown, replace_blocks, rows_block
 from reports.table import build_table
 
 RESULTS = "results"
 DOCS_WITH_BLOCKS = ("README.md", "docs/findings.md")
-IGNORED = ("compute", "run.plugins")  # where a job ran and where plug-in files lay: not what it computed
-Resolve = Callable[[list[str]], dict[str, Any]]  # CLI arguments -> today's config as a dict
-
-
-def flat(d: Any, prefix: str = "") -> dict[str, Any]:
-    """{'a': {'b': 1}} -> {'a.b': 1}; lists and scalars are leaves."""
-    if not isinstance(d, dict):
-        return {prefix: d}
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        out.update(flat(v, f"{prefix}.{k}" if prefix else str(k)))
-    return out if out or not prefix else {prefix: {}}
-
-
-def differing_keys(kept: dict[str, Any], today: dict[str, Any]) -> tuple[str, ...]:
-    """The dotted keys whose values differ, or that only one of the two configs has."""
-    a, b = flat(kept), flat(today)
-    keys = sorted(k for k in set(a) | set(b) if a.get(k, ...) != b.get(k, ...))
-    return tuple(k for k in keys if not any(k == i or k.startswith(i + ".") for i in IGNORED))
+Resolve = Callable[[list[str]], AuditConfig]  # CLI arguments -> the config today's code makes of them
 
 
 def find_folders(repo: Path) -> list[Path]:
@@ -51,6 +35,8 @@ def find_folders(repo: Path) -> list[Path]:
 
 
 def read_folder(repo: Path, folder: Path, resolve: Resolve) -> KeptFolder:
+    """One kept folder, with the config keys in which it differs from what its recorded command
+    gives today (its config.json read as today's code reads older ones, pipeline/run.py)."""
     rel = folder.relative_to(repo).as_posix()
     try:
         config = json.loads((folder / "config.json").read_text(encoding="utf-8"))
@@ -59,17 +45,24 @@ def read_folder(repo: Path, folder: Path, resolve: Resolve) -> KeptFolder:
         provenance = json.loads(prov_path.read_text(encoding="utf-8")) if prov_path.exists() else None
     except (OSError, json.JSONDecodeError, TypeError) as exc:
         raise InputError(f"{rel}: not a readable run folder ({exc})") from exc
+
+    def not_comparable(why: str) -> KeptFolder:
+        return KeptFolder(path=rel, config=config, provenance=provenance, rows=rows, differs=None,
+                          why_not_comparable=why)
+
     argv = (provenance or {}).get("argv")
     if not isinstance(argv, list):
-        return KeptFolder(path=rel, config=config, provenance=provenance, rows=rows, differs=None,
-                          why_not_comparable="its command was not recorded")
+        return not_comparable("its command was not recorded")
+    try:
+        kept = read_config(folder)
+    except InputError as exc:
+        return not_comparable(f"today's code cannot read its config: {exc}")
     try:
         today = resolve([str(a) for a in argv])
     except InputError as exc:
-        return KeptFolder(path=rel, config=config, provenance=provenance, rows=rows, differs=None,
-                          why_not_comparable=f"today's code refuses its command: {exc}")
+        return not_comparable(f"today's code refuses its command: {exc}")
     return KeptFolder(path=rel, config=config, provenance=provenance, rows=rows,
-                      differs=differing_keys(config, today))
+                      differs=tuple(settings_differ(kept, today)))
 
 
 def _order(rows: list) -> list:

@@ -148,25 +148,32 @@ def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
 
 def _what_computes(cfg: AuditConfig) -> dict[str, Any]:
     """Everything in a config that determines its jobs' numbers, flattened: not the backend, not the
-    profile's name, not which defenses and eps it covers; each covered defense's complete settings."""
+    profile's name, not which defenses and eps it covers, not where plug-in files lay; each covered
+    defense's complete settings."""
     d = cfg.to_dict()
     d.pop("profile")
     d.pop("compute")
-    d["run"] = {k: v for k, v in d["run"].items() if k not in ("defenses", "eps")}
+    d["run"] = {k: v for k, v in d["run"].items() if k not in ("defenses", "eps", "plugins")}
     d["defense_settings"] = {name: cfg.defense_spec(name).settings for name in cfg.run.defenses}
     return _flat(d)
+
+
+def settings_differ(kept: AuditConfig, today: AuditConfig) -> list[str]:
+    """The dotted config keys whose values differ between a kept run's config and today's, or that
+    only one of them has."""
+    then, now = _what_computes(kept), _what_computes(today)
+    return sorted(k for k in then.keys() | now.keys() if then.get(k, _MISSING) != now.get(k, _MISSING))
 
 
 def folder_matches_today(folder: Path) -> tuple[bool, list[str]]:
     """Whether a finished run folder's settings are those of today's profile (the one it names, for
     the same defenses and eps), and the dotted config keys that differ. InputError when the folder
-    or its profile cannot be read."""
+    or its profile cannot be read. (The index of results/ compares with the folder's own recorded
+    command instead: pipeline/notes.py.)"""
     cfg = read_config(Path(folder))
     data = load_profile(cfg.profile)
     data["run"] = {**data.get("run", {}), "defenses": list(cfg.run.defenses), "eps": list(cfg.run.eps)}
-    today = from_dict(data)
-    then, now = _what_computes(cfg), _what_computes(today)
-    differ = sorted(k for k in then.keys() | now.keys() if then.get(k, _MISSING) != now.get(k, _MISSING))
+    differ = settings_differ(cfg, from_dict(data))
     return not differ, differ
 
 

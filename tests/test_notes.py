@@ -14,7 +14,7 @@ import pytest
 import run_audit
 from core.provenance import collect
 from core.results import Row
-from pipeline.notes import differing_keys, render_all, stale_generated
+from pipeline.notes import render_all, stale_generated
 from reports.notes import END, KeptFolder, block_specs, folder_notes, replace_blocks
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -121,14 +121,6 @@ def test_a_block_without_its_end_is_refused() -> None:
         "a\n<!-- begin generated: s -->\nnew s\n" + END + "\nb")
 
 
-def test_differing_keys_name_every_difference_but_where_it_ran() -> None:
-    kept = {"train": {"lr": 0.001, "epochs": 8}, "gia": {"extra": {"gani": ["adaptive"]}}, "compute": {"a": 1},
-            "run": {"plugins": ["/x.py"], "seed": 0}}
-    today = {"train": {"lr": 0.01, "epochs": 8}, "gia": {}, "compute": {"a": 2}, "run": {"plugins": [], "seed": 0}}
-    assert differing_keys(kept, today) == ("gia", "gia.extra.gani", "train.lr")
-    assert differing_keys(today, today) == ()
-
-
 def test_provenance_records_the_command_and_the_machine(tmp_path: Path) -> None:
     prov = collect(["--profile", "smoke", "--defense", "none"], device="cpu")
     assert prov["command"] == "python run_audit.py --profile smoke --defense none"
@@ -144,3 +136,21 @@ def test_every_kept_folder_has_provenance_and_is_rendered() -> None:
     for folder in folders:
         assert (folder / "provenance.json").is_file(), f"{folder.relative_to(ROOT)} has no provenance.json"
         assert folder / "NOTES.md" in texts
+
+
+def test_the_index_lists_a_folder_of_older_settings_as_such(tmp_path: Path) -> None:
+    repo = _copy_repo_texts(tmp_path)
+    folder = repo / "results" / "default-grid" / "dpsgd-eps1"
+    cfg = json.loads((folder / "config.json").read_text())
+    cfg["train"]["epochs"] += 1
+    (folder / "config.json").write_text(json.dumps(cfg))
+    (repo / "results" / "default-grid" / "none" / "provenance.json").unlink()
+    texts = render_all(repo, run_audit.resolve_command)
+    index = texts[repo / "results" / "README.md"]
+    line = next(x for x in index.splitlines() if "`default-grid/dpsgd-eps1`" in x)
+    assert "older settings: 1 differ (`train.epochs`)" in line
+    line = next(x for x in index.splitlines() if "`default-grid/none`" in x)
+    assert "not comparable (its command was not recorded)" in line
+    readme = texts[repo / "README.md"]
+    marked = [x for x in readme.splitlines() if x.startswith("| `")and "†" in x]
+    assert [x.split("|")[1].strip() for x in marked] == ["`none` †", "`dpsgd` †"]
