@@ -11,7 +11,7 @@ inputs). The GPU estimate divides the step's floating-point operations (counted 
 `torch.utils.flop_counter` for the `none` step, times each defense's measured CPU ratio to `none`)
 by an assumed sustained fp32 throughput (`--gpu-tflops`, default 20: about a third of an H100's fp32
 peak). It is an estimate with a stated assumption, not a measurement; the attacks' and audits'
-time is not included (on `default` they are about 60 % of a row, README "Measured").
+time is not included (a kept folder's `run/time_*_s` rows show their share of a row).
 """
 from __future__ import annotations
 

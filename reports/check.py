@@ -1,4 +1,4 @@
-"""The CI regression gate (README, "The CI gate"): `--write-baseline PATH` and `--check BASELINE.json`.
+"""The CI regression gate (docs/gate.md): `--write-baseline PATH` and `--check BASELINE.json`.
 
 A baseline is a JSON file holding, for every table row (defense, eps_target), each attack-strength
 column with a value and an absolute tolerance, plus the audit verdicts:
@@ -15,7 +15,7 @@ from not violated to `violated`, or when the run lacks a row or a number the bas
 that cannot compare must not pass). Which columns are gated, in which direction and with which
 default tolerance is each column's own record in the catalogue (`reports/columns.py`), so a
 tolerance follows its column's name. Tolerances: with one seed, those defaults, sized from the
-seed-to-seed spread measured on the `smoke` profile (README, "CI gate"); with several seeds, the
+seed-to-seed spread measured on the `smoke` profile (docs/gate.md); with several seeds, the
 larger of that default and 3 standard deviations across the seeds. Edit the file to tighten them.
 """
 from __future__ import annotations

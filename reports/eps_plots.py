@@ -2,7 +2,7 @@
 
 Window-level defenses are drawn solid, recording- or subject-level ones dashed; the defenses sit side
 by side at each eps, one colour each in both plots; an x at the top marks a (defense, eps) whose
-training diverged. Drawn from the results rows only (README, "Every run writes one folder").
+training diverged. Drawn from the results rows only (docs/usage.md section 2).
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""PNG plots of a run (README, "Every run writes one folder"), drawn from numbers the attacks already computed.
+"""PNG plots of a run (docs/usage.md section 2), drawn from numbers the attacks already computed.
 
 `write_plots(rows, arrays, out_dir)`: ROC curves per defense (log-log), a sample held-out trajectory
 (truth versus prediction), a reconstructed window against its truth, a recovered trajectory segment

@@ -1,4 +1,4 @@
-"""The README's eps grid on `default` is kept as finished run folders, one per job, under
+"""The eps grid on `default` (docs/findings.md section 1) is kept as finished run folders, one per job, under
 results/default-grid/. They are data, written by older versions: each must still be readable (its
 config.json through `pipeline.config.migrate_saved`), hold the one job its config names, and together
 they must merge into one table (`--report-only ... --out`). Whether a folder's settings are still
@@ -22,7 +22,7 @@ FOLDERS = sorted(p for p in GRID.iterdir() if p.is_dir()) if GRID.exists() else 
 
 
 def test_the_grid_has_finished_jobs() -> None:
-    assert FOLDERS, "results/default-grid holds the README's grid figures' jobs"
+    assert FOLDERS, "results/default-grid holds the kept grid's jobs"
 
 
 @pytest.mark.parametrize("folder", FOLDERS, ids=[p.name for p in FOLDERS])
