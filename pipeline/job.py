@@ -4,7 +4,7 @@
 exact job (`pipeline.config.job_key`) has run before; otherwise `run_defense` trains (or loads) the
 bank under the defense, measures utility, states the guarantee and runs each configured attack
 family through its entry point (pipeline/families.py). A training that diverges gives a row that
-says so (`diverged_bank`; README, column `diverged`), cached like any other.
+says so (`diverged_bank`; column `diverged` in docs/columns.md), cached like any other.
 """
 from __future__ import annotations
 
