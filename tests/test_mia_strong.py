@@ -80,6 +80,25 @@ def test_an_attack_reading_only_the_reference_keep_matrix_is_at_chance() -> None
     assert auc(raw, y) < 0.1
 
 
+class KeepOnlyNoRefs(KeepOnly):
+    """The same reader, declaring that it needs no references (as `loss` does)."""
+
+    name = "keep_only_no_refs"
+    min_references = 0
+
+
+def test_an_attack_declaring_no_references_still_sees_balanced_ones() -> None:
+    # every recording is IN for exactly m // 2 models, so unbalanced references reveal membership:
+    # the count among the others is m // 2 - 1 for a member and m // 2 for a non-member
+    rng = np.random.default_rng(1)
+    m, n_rec = 8, 1500
+    sig = Signals(loss=np.ones((m, n_rec)), keep=balanced_keep(m, n_rec, rng), groups=np.arange(n_rec))
+    targets = [0, 1, 2, 3]
+    s = np.concatenate([KeepOnlyNoRefs().score(sig, t, seed=0) for t in targets])
+    y = np.concatenate([sig.keep[t] for t in targets])
+    assert abs(auc(s, y) - 0.5) < 0.03  # 6000 pooled scores, about 4 null sds
+
+
 # -- augmented queries, recording level, held-out population ----------------------------------------
 def test_augmented_queries_average_out_query_noise() -> None:
     sig = grouped(m=64, delta=0.25, noise=0.5, seed=1)  # 64 models: little fitting error

@@ -247,11 +247,12 @@ class MiaAttack(abc.ABC):
         for name in self.requires():
             if getattr(signals, name) is None:
                 raise ValueError(f"{self.name} with this config needs the {name!r} signals")
-        if self.references_needed() > 0:
-            refs = balance(refs, balance_rng(seed, signals.n_models, target))
-            if not refs.usable.any():  # else every score would come from a fallback over nothing
-                raise ValueError(f"{self.name}: balancing kept none of the {refs.n_models} reference models "
-                                 "(each is IN or OUT for every example, never both)")
+        # always balanced, whatever the attack declares: an attack that claims no references could
+        # otherwise read the target's membership out of how many of the others hold an example
+        refs = balance(refs, balance_rng(seed, signals.n_models, target))
+        if self.references_needed() > 0 and not refs.usable.any():  # every score a fallback over nothing
+            raise ValueError(f"{self.name}: balancing kept none of the {refs.n_models} reference models "
+                             "(each is IN or OUT for every example, never both)")
         rng = np_rng(seed, "mia", self.name, signals.n_models, target)
         out = np.asarray(self._score(Query.of(signals, target), refs, rng), dtype=np.float64)
         if out.shape != (signals.n_examples,) or not np.all(np.isfinite(out)):
