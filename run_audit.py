@@ -44,7 +44,7 @@ from pipeline.run import (
     write_results,
 )
 from reports.check import CheckResult
-from reports.notes import write_provenance
+from reports.notes import read_provenance, write_provenance
 from reports.table import diverged_notes, status_line
 from targets.data.sources import check_source, load_recordings
 from targets.data.windows import build_windows
@@ -227,8 +227,14 @@ def _argv(argv: list[str] | None) -> list[str]:
 
 def resolve_command(argv: list[str]) -> AuditConfig:
     """The config a recorded command would run with today's code and profiles (a kept folder's
-    settings are compared with it)."""
-    return load_config(build_parser().parse_args(argv))
+    settings are compared with it); ConfigError when today's CLI refuses the command's flags."""
+    try:
+        args, unknown = build_parser().parse_known_args(argv)
+    except SystemExit as exc:  # argparse refused a value (it has printed why)
+        raise ConfigError(f"this version's CLI refuses {' '.join(argv)!r}") from exc
+    if unknown:
+        raise ConfigError(f"flags this version does not know: {' '.join(unknown)}")
+    return load_config(args)
 
 
 def write_notes(args: argparse.Namespace) -> int:
@@ -258,8 +264,12 @@ def main(argv: list[str] | None = None) -> int:
             baseline = load_baseline(args.check, cfg)
             out = args.out or args.report_only[0]
             if args.out is not None:  # a new run folder, complete: config, rows, arrays, then tables and plots
+                if any(args.out.resolve() == d.resolve() for d in args.report_only):
+                    raise InputError(f"--out {args.out} is one of the --report-only folders: its config and "
+                                     "provenance would be overwritten; give a new folder")
+                prov = collect(_argv(argv), device="cpu", merged_from=[read_provenance(d) for d in args.report_only])
                 start_run_dir(cfg, out)
-                write_provenance(out, collect(_argv(argv), device=cfg.run.device))
+                write_provenance(out, prov)
                 write_results(out, rows, arrays)
             md, result = finish(rows, arrays, out, cfg, write_baseline_to=args.write_baseline, baseline=baseline)
             return report(md, out, result, args)
@@ -273,8 +283,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     out = args.out or default_run_dir(cfg)
+    prov = collect(_argv(argv), device=cfg.run.device)
     start_run_dir(cfg, out)
-    write_provenance(out, collect(_argv(argv), device=cfg.run.device))
+    write_provenance(out, prov)
     try:
         on_job = None if args.quiet else (lambda job_rows: print(status_line(job_rows), flush=True))
         rows, arrays = run_all(cfg, windows, cache=Cache(args.cache), on_job=on_job)

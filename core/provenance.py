@@ -38,8 +38,11 @@ def commit() -> tuple[str | None, bool | None]:
     return head, None if status is None else bool(status)
 
 
-def collect(argv: list[str], *, device: str) -> dict[str, Any]:
-    """The provenance of a run started now with the CLI arguments `argv` on `device`."""
+def collect(argv: list[str], *, device: str, merged_from: list[dict[str, Any] | None] | None = None
+            ) -> dict[str, Any]:
+    """The provenance of a run started now with the CLI arguments `argv` on `device` (this machine's);
+    `merged_from`: for a `--report-only` merge, the provenance of each source folder (None where a
+    source has none), since the numbers are theirs."""
     head, dirty = commit()
     return {
         "format": FORMAT,
@@ -48,9 +51,10 @@ def collect(argv: list[str], *, device: str) -> dict[str, Any]:
         "argv": list(argv),
         "commit": head,
         "dirty": dirty,
-        "cores": os.cpu_count(),
+        "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
         "device": device,
-        "gpu": torch.cuda.get_device_name(device) if device.startswith("cuda") else None,
+        "gpu": torch.cuda.get_device_name(device) if device.startswith("cuda") and torch.cuda.is_available() else None,
         "python": platform.python_version(),
         "torch": torch.__version__,
+        **({"merged_from": list(merged_from)} if merged_from is not None else {}),
     }

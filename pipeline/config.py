@@ -214,7 +214,8 @@ def migrate_saved(data: Any) -> tuple[Any, list[str]]:
         gia = dict(gia)
         for what, fallback in (("headline", None), ("extra", [])):
             old = gia.get(what)
-            if isinstance(old, dict) and not set(old) <= {"low_rank", "default"}:
+            # a saved per-kind choice always has both keys; anything else (an old {} included) is by name
+            if isinstance(old, dict) and set(old) != {"low_rank", "default"}:
                 gia[what] = _per_kind(old, what, fallback)
                 notes.append(f"gia.{what}: by defense name -> by kind of release {gia[what]}")
         data = {**data, "gia": gia}

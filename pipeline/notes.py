@@ -20,7 +20,15 @@ from defenses import BUILTIN
 from pipeline.config import AuditConfig
 from pipeline.run import read_config, settings_differ
 from reports.columns import glossary_markdown
-from reports.notes import KeptFolder, block_specs, folder_notes, index_markdown, replace_blocks, rows_block
+from reports.notes import (
+    KeptFolder,
+    block_specs,
+    folder_notes,
+    index_markdown,
+    read_provenance,
+    replace_blocks,
+    rows_block,
+)
 from reports.table import build_table
 
 RESULTS = "results"
@@ -41,8 +49,7 @@ def read_folder(repo: Path, folder: Path, resolve: Resolve) -> KeptFolder:
     try:
         config = json.loads((folder / "config.json").read_text(encoding="utf-8"))
         rows = tuple(read_rows(folder / "results.jsonl"))
-        prov_path = folder / "provenance.json"
-        provenance = json.loads(prov_path.read_text(encoding="utf-8")) if prov_path.exists() else None
+        provenance = read_provenance(folder)
     except (OSError, json.JSONDecodeError, TypeError) as exc:
         raise InputError(f"{rel}: not a readable run folder ({exc})") from exc
 
@@ -50,6 +57,8 @@ def read_folder(repo: Path, folder: Path, resolve: Resolve) -> KeptFolder:
         return KeptFolder(path=rel, config=config, provenance=provenance, rows=rows, differs=None,
                           why_not_comparable=why)
 
+    if (provenance or {}).get("merged_from") is not None:
+        return not_comparable("a --report-only merge of other folders: compare its sources")
     argv = (provenance or {}).get("argv")
     if not isinstance(argv, list):
         return not_comparable("its command was not recorded")
@@ -83,6 +92,12 @@ def render_block(spec: str, folders: list[KeptFolder]) -> str:
     chosen = [f for f in folders if f.path == source or f.path.startswith(source + "/")]
     if not chosen:
         raise InputError(f"generated block {spec!r}: no kept run folder under {source}")
+    owner: dict[tuple, str] = {}
+    for f in chosen:  # as `--report-only` merges: a job held by two folders has no one row
+        for job in {(r.defense, r.eps_target, r.seed) for r in f.rows}:
+            if job in owner:
+                raise InputError(f"generated block {spec!r}: job {job} is in both {owner[job]} and {f.path}")
+            owner[job] = f.path
     rows = [r for f in chosen for r in f.rows]
     if len(parts) == 3:
         if not parts[2].startswith("eps="):

@@ -14,6 +14,7 @@ import this module (docs/architecture.md section 1).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import re
 import sys
 from pathlib import Path
@@ -30,6 +31,7 @@ from core.schema import (
     DIVERGED,
     GIA_BEST,
     GUARANTEE,
+    MEMORISATION,
     MIA_AUC,
     MIA_AUC_HI,
     MIA_AUC_LO,
@@ -194,9 +196,23 @@ CATALOGUE: tuple[Column, ...] = (
       description="the non-member recording scores pooled over the leave-one-out targets"),
     C(name="mia_nonmember_recordings", source=(MIA_BEST, "n_nonmember_recordings"), kind="count", summary_at=190,
       spread=False, description="the distinct non-member recordings behind those scores"),
+    # -- memorisation: what there is to find (section 6) --
+    C(name="mem_ratio", source=(MEMORISATION, "ratio"), kind="number", summary_at=195, status_at=65,
+      interval=("mem_ratio_lo", "mem_ratio_hi"), sample_size=("mem_member_recordings", "member recordings"),
+      description="the target's eval-mode loss on non-member pool recordings over that on its member ones"),
+    C(name="mem_ratio_lo", source=(MEMORISATION, "ratio_lo"), kind="number",
+      description="lower end of `mem_ratio`'s 95 % interval (bootstrap over recordings, each side apart)"),
+    C(name="mem_ratio_hi", source=(MEMORISATION, "ratio_hi"), kind="number",
+      description="upper end of `mem_ratio`'s 95 % interval"),
+    C(name="mem_loss_member", source=(MEMORISATION, "member_loss"), kind="number",
+      description="the target's mean eval-mode loss on the pool recordings it trained on (recordings weigh alike)"),
+    C(name="mem_loss_nonmember", source=(MEMORISATION, "nonmember_loss"), kind="number",
+      description="the target's mean eval-mode loss on the pool recordings it did not train on"),
+    C(name="mem_member_recordings", source=(MEMORISATION, "n_member_recordings"), kind="count", spread=False,
+      description="the pool recordings the target trained on (the non-members are the other pool recordings)"),
     # -- gradient inversion (section 7) --
     C(name="gia_attack", source=(GIA_BEST, "attack"), kind="text", summary_at=200,
-      description="the headline inversion attack, fixed per defense (`adaptive` or `invertgrad`)"),
+      description="the headline inversion attack, chosen by the kind of release the defense declares (`gia.headline`)"),
     C(name="gia_similarity", source=(GIA_BEST, "similarity"), kind="number", summary_at=210, gate="rising",
       tolerance=0.15, description="mean RS of the headline attack's reconstructions with their source windows"),
     C(name="gia_success", source=(GIA_BEST, "success"), kind="fraction", summary_at=220, status_at=70,
@@ -332,16 +348,15 @@ def check_catalogue(catalogue: tuple[Column, ...]) -> None:
             raise ValueError(f"column {c.name}: names {unknown}, which are not columns")
 
 
-_cached: tuple[tuple[Column, ...], Views] | None = None
-
-
 def views() -> Views:
     """The views of the current `CATALOGUE`, read at call time (so a patched catalogue reaches every
     reader) and computed once per catalogue."""
-    global _cached
-    if _cached is None or _cached[0] is not CATALOGUE:
-        _cached = (CATALOGUE, Views.of(CATALOGUE))
-    return _cached[1]
+    return _views_of(CATALOGUE)
+
+
+@functools.lru_cache(maxsize=4)
+def _views_of(catalogue: tuple[Column, ...]) -> Views:
+    return Views.of(catalogue)
 
 
 def glossary_markdown(catalogue: tuple[Column, ...] | None = None) -> str:

@@ -61,7 +61,7 @@ version (held-out windows with random labels, scored by loss) is `--set audit.on
 only:
 
 - `violated`: the bound exceeds the claim: the claim is false.
-- `inconclusive`: the bound is 0, or the ceiling is below the claim: no evidence either way.
+- `inconclusive`: the bound is 0, or the ceiling is not above the claim: no evidence either way.
 - `not refuted`: the audit could have refuted the claim and did not.
 - `n/a`: no claim.
 
@@ -93,6 +93,12 @@ how many references hold an example.
 - **Threat model:** the attacker knows the training recipe and defense, has population data (the
   held-out recordings), trains K-1 shadow models, and queries the target's loss on windows and on yaw
   rotations of them.
+- **Memorisation** (`mem_*`, attacks/mia/memorisation.py): not an attack but what there is for one
+  to find. `mem_ratio` is the target's eval-mode loss on the pool recordings it did not train on over
+  that on the ones it did (each recording's mean window loss, recordings weighed alike), with a 95 %
+  bootstrap interval that resamples member and non-member recordings apart. Near 1, the model learned
+  nothing private and a weak attack is all one can expect; well above 1 with an AUC near 0.5, the
+  attacks are what is weak.
 
 ## 7. Gradient inversion
 
@@ -101,8 +107,10 @@ of released updates (the defense's own `release` output for a batch, plus the we
 the clean gradient or the batch's loss) at the early checkpoint and the final model. 64 training
 windows per checkpoint at B = 1 on `default` (different windows at each checkpoint, distinct
 recordings first), plus a B = 4 setting scored by Hungarian matching, in the detail rows. The headline
-attack is fixed per defense (`adaptive`, the layer-wise cosine and subspace attack, against
-`gani`/`directional`/`gani-dp`; `invertgrad`, Geiping 2020 adapted, otherwise); `analytic` and the
+attack is fixed before the run by the kind of release the defense declares, never by its name
+(`gia.headline`: `adaptive`, the layer-wise cosine and subspace attack, for a low-rank release, one
+whose `subspace_rank()` is set, as `gani`, `directional` and `gani-dp` declare; `invertgrad`, Geiping
+2020 adapted, otherwise); `analytic` and the
 others run on 16 windows for comparison. Similarity RS = max(0, mean over the 6 channels of the Pearson
 correlation); success = RS >= 0.7 and top-1 identification of the source among 999 distractor windows
 of other recordings, with a 95 % Clopper-Pearson interval. `results.jsonl` also has, per attack,

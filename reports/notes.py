@@ -44,6 +44,16 @@ class KeptFolder:
         return self.differs is not None and not self.differs
 
 
+def read_provenance(folder: str | Path) -> dict[str, Any] | None:
+    """A run folder's provenance.json, or None when it has none (or an unreadable one)."""
+    path = Path(folder) / "provenance.json"
+    try:
+        out = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return None
+    return out if isinstance(out, dict) else None
+
+
 def write_provenance(out_dir: str | Path, provenance: dict[str, Any]) -> None:
     """provenance.json of a run folder (core/provenance.py collects it), written atomically."""
     atomic_write_text(Path(out_dir) / "provenance.json", json.dumps(provenance, indent=2, sort_keys=True) + "\n")
@@ -80,7 +90,8 @@ def _bound(row: dict[str, Cell], col: str) -> str:
 
 
 HEADLINE_HEAD = ("defense", "unit", "eps", "claim: run / step", "step eps_lb (ceiling)", "verdict",
-                 "one-run eps_lb (ceiling)", "verdict", "MIA: attack, AUC [95 %], n", "GIA success % [95 %] of n",
+                 "one-run eps_lb (ceiling)", "verdict", "MIA: attack, AUC [95 %], n", "memorisation [95 %]",
+                 "GIA success % [95 %] of n",
                  "TRA advantage, points [95 %], p, n", "ATE, bank mean (sd), m", "naive ATE, m")
 
 
@@ -88,18 +99,19 @@ def headline_cells(row: dict[str, Cell]) -> list[str]:
     """One row of the headline table: the claim, both audits with their ceilings, the three attack
     families with intervals and sample sizes, and utility against the constant-speed baseline."""
     if row.get("diverged"):
-        tail = [f"diverged: {row['diverged']}"] + [""] * 4
+        tail = [f"diverged: {row['diverged']}"] + [""] * 5
     else:
         mia = "--" if row.get("mia_auc") is None else (
             f"{row.get('mia_attack')} {_pm(row, 'mia_auc', 3)}{_interval(row, 'mia_auc', 3)}, "
             f"{_count(row.get('mia_nonmembers'))}")
+        mem = "--" if row.get("mem_ratio") is None else f"{_pm(row, 'mem_ratio', 2)}{_interval(row, 'mem_ratio', 2)}"
         gia = "--" if row.get("gia_success") is None else (
             f"{_pm(row, 'gia_success', 1, 100)}{_interval(row, 'gia_success', 1, 100)} of {_count(row.get('gia_n'))}")
         tra = "--" if row.get("tra_advantage") is None else (
             f"{_pm(row, 'tra_advantage', 1, 100)}{_interval(row, 'tra_advantage', 1, 100)}, "
             f"{_num(row.get('tra_p'), 3)}, {_count(row.get('tra_n'))}")
         ate = "--" if row.get("ate") is None else f"{_pm(row, 'ate', 2)} ({_num(row.get('ate_sd'), 2)})"
-        tail = [mia, gia, tra, ate, _num(row.get("ate_naive"), 2)]
+        tail = [mia, mem, gia, tra, ate, _num(row.get("ate_naive"), 2)]
     claim = "--" if row.get("eps_claimed") in (None, "inf") else (
         f"{_num(row.get('eps_claimed'), 3)} / {_num(row.get('eps_step_claimed'), 2)}")
     eps = "--" if row.get("eps_target") is None else f"{row['eps_target']:g}"
@@ -159,14 +171,20 @@ def _job_caveats(rows: list[Row]) -> list[str]:
             notes.append(f"training diverged: {v[('run', 'diverged')]}")
         for comp, name in (("audit.step", "step audit"), ("audit.onerun", "one-run audit")):
             lb, ceiling = v.get((comp, "eps_lb")), v.get((comp, "max_certifiable"))
+            claim = v.get((comp, "eps_claimed"))
             if isinstance(lb, int | float) and isinstance(ceiling, int | float):
-                if lb >= ceiling - 1e-9:
+                if round(lb, 2) >= round(ceiling, 2):  # at the ceiling as the tables print it
                     notes.append(f"{name} bound at its ceiling {ceiling:.2f}: the true loss may be larger")
                 elif lb <= 0:
                     notes.append(f"{name} bound 0: inconclusive, not evidence that the claim holds")
+                if isinstance(claim, int | float) and math.isfinite(claim) and ceiling <= claim:
+                    notes.append(f"{name} ceiling {ceiling:.2f} is not above the claim {claim:.3g}: this audit "
+                                 "could not have refuted it")
         fpr_min = v.get(("mia.best", "fpr_min"))
-        if isinstance(fpr_min, int | float) and fpr_min > 0.01:
-            notes.append(f"MIA's smallest resolvable FPR is {100 * fpr_min:.2f} %: TPR at 1 % FPR is n/a")
+        unresolved = [f"{f:g} %" for f in (1, 0.1) if isinstance(fpr_min, int | float) and fpr_min > f / 100]
+        if unresolved:
+            notes.append(f"MIA's smallest resolvable FPR is {100 * fpr_min:.2f} %: TPR at "
+                         f"{' and '.join(unresolved)} FPR is n/a")
         if v.get(("run", "job_from_cache")):
             notes.append("the job was read from the cache: its numbers and wall time are those of the run that "
                          "computed it")
@@ -280,6 +298,7 @@ def rows_block(folders: list[KeptFolder], table: list[dict[str, Cell]], source: 
              "the ceiling in brackets is the largest bound the audit could certify.", "",
              headline_table(table, marks).rstrip("\n")]
     if stale:
-        lines += ["", "† made with settings that differ from today's profile (results/README.md lists which); "
-                  "re-run the folder's command to measure it with today's code."]
+        lines += ["", "† from a folder whose settings differ from what its command gives today, or cannot be "
+                  "compared with it (results/README.md says which and why); re-run the folder's command to "
+                  "measure it with today's code."]
     return "\n".join(lines) + "\n"

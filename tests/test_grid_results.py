@@ -83,3 +83,10 @@ def test_the_kept_jobs_merge_into_one_table(tmp_path: Path) -> None:
     assert run_audit.main([*args, "--out", str(tmp_path / "grid"), "--quiet"]) == 0
     with open(tmp_path / "grid" / "table.csv") as fh:
         assert len(list(csv.DictReader(fh))) == len(FOLDERS)
+
+
+def test_an_old_empty_extra_means_no_extra_attacks_not_todays_default() -> None:
+    data = json.loads((GRID / "none" / "config.json").read_text())
+    data["gia"]["extra"] = {}  # an older version's "no extra attacks for any defense"
+    migrated, _ = migrate_saved(data)
+    assert migrated["gia"]["extra"] == {"low_rank": [], "default": []}

@@ -95,7 +95,8 @@ def _row(metric: str, value, component: str = "run", defense: str = "dpsgd", eps
 
 
 def test_a_folders_notes_say_what_the_run_recorded() -> None:
-    rows = (_row("eps_lb", 4.41, "audit.onerun"), _row("max_certifiable", 4.41, "audit.onerun"),
+    rows = (_row("eps_lb", 4.4095, "audit.onerun"), _row("max_certifiable", 4.4118, "audit.onerun"),
+            _row("eps_claimed", 8.0, "audit.onerun"),
             _row("eps_lb", 0.0, "audit.step"), _row("max_certifiable", 11.82, "audit.step"),
             _row("fpr_min", 0.02, "mia.best"), _row("diverged", "shadow 3 at epoch 2, step 5 (loss nan)"),
             _row("job_from_cache", 1.0), _row("models_from_cache", 2.0), _row("n_models", 8.0),
@@ -106,9 +107,10 @@ def test_a_folders_notes_say_what_the_run_recorded() -> None:
                                    provenance=prov, rows=rows, differs=()))
     assert "python run_audit.py --defense dpsgd --eps 1" in text
     assert f"{prov['cores']} CPU cores" in text
-    assert "one-run audit bound at its ceiling 4.41" in text
+    assert "one-run audit bound at its ceiling 4.41" in text  # 4.4095 prints as its ceiling 4.41
     assert "step audit bound 0: inconclusive" in text
-    assert "TPR at 1 % FPR is n/a" in text
+    assert "TPR at 1 % and 0.1 % FPR is n/a" in text
+    assert "one-run audit ceiling 4.41 is not above the claim 8: this audit could not have refuted it" in text
     assert "training diverged: shadow 3 at epoch 2" in text
     assert "2 of 8 bank models came from the cache" in text
     assert "wall time: 12 s over 1 job(s)" in text
@@ -154,3 +156,27 @@ def test_the_index_lists_a_folder_of_older_settings_as_such(tmp_path: Path) -> N
     readme = texts[repo / "README.md"]
     marked = [x for x in readme.splitlines() if x.startswith("| `")and "†" in x]
     assert [x.split("|")[1].strip() for x in marked] == ["`none` †", "`dpsgd` †"]
+
+
+def test_a_merge_records_its_sources_and_may_not_overwrite_one(tmp_path: Path) -> None:
+    a, b = ROOT / "results" / "default-grid" / "none", ROOT / "results" / "default-grid" / "dpsgd-eps1"
+    out = tmp_path / "merged"
+    assert run_audit.main(["--report-only", str(a), "--report-only", str(b), "--out", str(out), "--quiet"]) == 0
+    prov = json.loads((out / "provenance.json").read_text())
+    assert [p["argv"] for p in prov["merged_from"]] == [["--defense", "none"], ["--defense", "dpsgd", "--eps", "1"]]
+    copy = tmp_path / "copy"
+    shutil.copytree(a, copy)
+    before = {p.name: p.read_bytes() for p in copy.iterdir()}
+    assert run_audit.main(["--report-only", str(copy), "--out", str(copy), "--quiet"]) == 2
+    assert {p.name: p.read_bytes() for p in copy.iterdir()} == before
+
+
+def test_a_command_todays_cli_refuses_makes_a_folder_not_comparable(tmp_path: Path) -> None:
+    repo = _copy_repo_texts(tmp_path)
+    prov_path = repo / "results" / "default-grid" / "none" / "provenance.json"
+    prov = json.loads(prov_path.read_text())
+    prov["argv"] = ["--defense", "none", "--no-such-flag"]
+    prov_path.write_text(json.dumps(prov))
+    index = render_all(repo, run_audit.resolve_command)[repo / "results" / "README.md"]
+    line = next(x for x in index.splitlines() if "`default-grid/none`" in x)
+    assert "not comparable (today's code refuses its command: flags this version does not know: --no-such-flag)" in line

@@ -24,11 +24,13 @@ import numpy as np
 from attacks.bank import Bank, BankSignals, FamilyResult, compute_signals
 from attacks.mia.base import MiaAttack, Signals
 from attacks.mia.evaluate import pool, score_levels, selection_auc
+from attacks.mia.memorisation import memorisation
 from attacks.mia.registry import MIA_ATTACKS
 from core import schema
 from core.config import Config, require
 from core.errors import ConfigError
 from core.results import Measure
+from core.seeds import np_rng
 
 LEVELS = ("window", "recording")
 
@@ -155,7 +157,8 @@ def run_mia(bank: BankSignals, cfg: MiaRunConfig, *, seed: int) -> MiaResult:
 
 
 def run_family(bank: Bank, cfg: MiaRunConfig) -> FamilyResult:
-    """The family's entry point: every attack x scope x level, the headline ('mia.best'), ROC arrays."""
+    """The family's entry point: every attack x scope x level, the headline ('mia.best'), ROC arrays,
+    and the target's memorisation (attacks/mia/memorisation.py), which no attack choice touches."""
     signals = compute_signals(bank.models, bank.windows, bank.splits, cache=bank.cache, key=bank.key,
                               n_queries=cfg.queries, population=cfg.population)
     result = run_mia(signals, cfg, seed=bank.recipe.seed)
@@ -166,4 +169,7 @@ def run_family(bank: Bank, cfg: MiaRunConfig) -> FamilyResult:
             Measure(schema.MIA_BEST, "rule", result.rule)]
     out += [Measure(schema.mia_component(a, "selection", result.level), "auc", v)
             for a, v in result.selection.items()]
+    mem = memorisation(signals.loss, signals.keep, signals.groups, target=0, n_boot=cfg.n_boot,
+                       rng=np_rng(bank.recipe.seed, "mia", "memorisation"))
+    out += [Measure(schema.MEMORISATION, k, v) for k, v in mem.items()]
     return FamilyResult(out, {schema.ARRAY_ROC: result.roc})

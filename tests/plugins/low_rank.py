@@ -1,5 +1,6 @@
 """A low-rank plug-in that subclasses nothing but Defense: the mean batch gradient truncated to its
-top-k singular subspace per tensor, no noise and no claim. It declares `subspace_rank()`, so the
+top-k singular subspace per tensor (the projection of GANI, Tariq et al., arXiv 2510.19352, eqs. 1-3,
+without its clipping and noise), no noise and no claim. It declares `subspace_rank()`, so the
 gradient inversion gives it the low-rank headline attack, whatever its name (tests/test_plugins.py)."""
 from __future__ import annotations
 
