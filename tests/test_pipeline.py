@@ -104,8 +104,8 @@ def test_clip_norm_bounds_a_per_sample_contribution() -> None:
 
 def test_family_results_use_schema_components() -> None:
     # the component names a family may emit are those of core/schema.py
-    fixed = {schema.MIA_BEST, schema.GIA, schema.GIA_BEST, schema.TRA, schema.TRA_DETAIL, schema.AUDIT_STEP,
-             schema.AUDIT_ONERUN}
+    fixed = {schema.MIA_BEST, schema.MEMORISATION, schema.GIA, schema.GIA_BEST, schema.TRA, schema.TRA_DETAIL,
+             schema.AUDIT_STEP, schema.AUDIT_ONERUN}
     assert schema.mia_component("lira", "pooled", "recording") == "mia.lira.pooled.recording"
     assert schema.gia_component("invertgrad", "final") == "gia.invertgrad.final"
     assert schema.gia_component("adaptive", "early", 4) == "gia.adaptive.early.b4"
