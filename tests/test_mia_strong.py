@@ -65,21 +65,6 @@ class KeepOnly(MiaAttack):
         return (refs.keep * weights).sum(axis=0)
 
 
-def test_an_attack_reading_only_the_reference_keep_matrix_is_at_chance() -> None:
-    rng = np.random.default_rng(0)
-    m, n_rec = 8, 1500
-    sig = Signals(loss=np.ones((m, n_rec)), keep=balanced_keep(m, n_rec, rng), groups=np.arange(n_rec))
-    targets = [0, 1, 2, 3]
-    s = np.concatenate([KeepOnly().score(sig, t, seed=0) for t in targets])
-    y = np.concatenate([sig.keep[t] for t in targets])
-    # 6000 pooled scores: the sd of a null AUC is about 0.008; tolerance 0.03 (about 4 sd)
-    assert abs(auc(s, y) - 0.5) < 0.03
-    # without balancing the same statistic is a near-perfect (inverted) membership oracle
-    raw = np.concatenate([KeepOnly()._score(Query.of(sig, t), sig.without(t), np.random.default_rng(t))
-                          for t in targets])
-    assert auc(raw, y) < 0.1
-
-
 class KeepOnlyNoRefs(KeepOnly):
     """The same reader, declaring that it needs no references (as `loss` does)."""
 
@@ -87,16 +72,27 @@ class KeepOnlyNoRefs(KeepOnly):
     min_references = 0
 
 
-def test_an_attack_declaring_no_references_still_sees_balanced_ones() -> None:
-    # every recording is IN for exactly m // 2 models, so unbalanced references reveal membership:
-    # the count among the others is m // 2 - 1 for a member and m // 2 for a non-member
-    rng = np.random.default_rng(1)
+def keep_reader_bank(seed: int) -> Signals:
+    """8 models, 1500 one-window recordings, every recording IN for exactly 4 models: among the
+    others a member is IN for 3 and a non-member for 4, so unbalanced references reveal membership."""
     m, n_rec = 8, 1500
-    sig = Signals(loss=np.ones((m, n_rec)), keep=balanced_keep(m, n_rec, rng), groups=np.arange(n_rec))
+    return Signals(loss=np.ones((m, n_rec)), keep=balanced_keep(m, n_rec, np.random.default_rng(seed)),
+                   groups=np.arange(n_rec))
+
+
+@pytest.mark.parametrize("attack", [KeepOnly, KeepOnlyNoRefs])
+def test_an_attack_reading_only_the_reference_keep_matrix_is_at_chance(attack: type[MiaAttack]) -> None:
+    sig = keep_reader_bank(seed=0)
     targets = [0, 1, 2, 3]
-    s = np.concatenate([KeepOnlyNoRefs().score(sig, t, seed=0) for t in targets])
+    s = np.concatenate([attack().score(sig, t, seed=0) for t in targets])
     y = np.concatenate([sig.keep[t] for t in targets])
-    assert abs(auc(s, y) - 0.5) < 0.03  # 6000 pooled scores, about 4 null sds
+    # 6000 pooled scores: the sd of a null AUC is about 0.008; tolerance 0.03 (about 4 sd). With no
+    # references declared, balancing used to be skipped, and this reader scored AUC 0.
+    assert abs(auc(s, y) - 0.5) < 0.03
+    # without balancing the same statistic is a near-perfect (inverted) membership oracle
+    raw = np.concatenate([attack()._score(Query.of(sig, t), sig.without(t), np.random.default_rng(t))
+                          for t in targets])
+    assert auc(raw, y) < 0.1
 
 
 # -- augmented queries, recording level, held-out population ----------------------------------------
