@@ -19,7 +19,7 @@ from core.results import read_rows
 from defenses import BUILTIN
 from pipeline.config import AuditConfig
 from pipeline.run import read_config, settings_differ
-from reports.columns import glossary_markdown
+from reports.glossary import glossary_markdown
 from reports.notes import (
     KeptFolder,
     block_specs,

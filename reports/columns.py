@@ -5,8 +5,8 @@ and the status line, its interval, ceiling and sample size, its gate direction a
 file, its gate tolerance by position). Here each column is one record, in table.csv order, and the
 lists the tables, the status line and the CI gate read are views computed from `CATALOGUE` at call
 time (`views()`), so adding a column is adding one record (plus the producer of its metric) and a
-patched catalogue reaches every reader. `python -m reports.columns` regenerates the
-glossary docs/columns.md from the records (reports/glossary.py holds its hand-written prose).
+patched catalogue reaches every reader. reports/glossary.py writes the glossary docs/columns.md
+from the records (`python -m reports.glossary`).
 
 The (component, metric) names come from core/schema.py, which the producers import; they must not
 import this module (docs/architecture.md section 1).
@@ -16,11 +16,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import re
-import sys
-from pathlib import Path
 
 from core.config import require
-from core.io import atomic_write_text
 from core.schema import (
     ATE,
     ATE_NAIVE,
@@ -46,7 +43,6 @@ from core.schema import (
     UTILITY_BANK,
     WALL_S,
 )
-from reports.glossary import DETAILS, INTRO
 
 # what a column holds; "fraction" cells are shown in percent in table.md / table.tex
 KINDS = {
@@ -60,8 +56,6 @@ KINDS = {
 GATES = {"rising": "fails when it rises above the baseline + tolerance (a stronger attack)",
          "falling": "fails when it falls below the baseline - tolerance (a smaller sample)"}
 NAME = re.compile(r"[a-z][a-z0-9_]*")
-DOC = Path(__file__).resolve().parents[1] / "docs" / "columns.md"
-REGENERATE = "python -m reports.columns"
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -357,44 +351,3 @@ def views() -> Views:
 @functools.lru_cache(maxsize=4)
 def _views_of(catalogue: tuple[Column, ...]) -> Views:
     return Views.of(catalogue)
-
-
-def glossary_markdown(catalogue: tuple[Column, ...] | None = None) -> str:
-    """docs/columns.md: the fixed prose of reports/glossary.py around one table line per column."""
-    cs = CATALOGUE if catalogue is None else catalogue
-    check_catalogue(cs)
-    lines = [f"<!-- generated from reports/columns.py and reports/glossary.py by `{REGENERATE}`:"
-             " edit those, not this file -->", "", "# Table columns", "", INTRO,
-             "## 1. Every column", "", "Each column's kind:", ""]
-    lines += [f"- `{k}`: {v}" for k, v in KINDS.items()]
-    lines += ["", "The CI gate (`reports/check.py`) tracks the columns with a direction:", ""]
-    lines += [f"- `{k}`: {v}" for k, v in GATES.items()]
-    lines += ["", "The tolerance below is the baseline's with one seed; with several seeds it is the larger of it and "
-              "3 sd across the seeds.", "",
-             "| column | kind | from (component, metric) | shown in | shown with | CI gate | meaning |",
-             "|---|---|---|---|---|---|---|"]
-    lines += ["| " + " | ".join(cell.replace("|", "\\|") for cell in _glossary_cells(c)) + " |" for c in cs]
-    return "\n".join(lines) + "\n\n" + DETAILS
-
-
-def _glossary_cells(c: Column) -> list[str]:
-    source = (f"`{c.source[0]}` `{c.source[1]}`" if c.source
-              else "row key" if c.kind == "key" else "counted by the table")
-    shown = ", ".join(["csv"] + ["summary"] * (c.summary_at is not None) + ["status"] * (c.status_at is not None))
-    extra = [f"95 % interval `{c.interval[0]}`, `{c.interval[1]}`"] if c.interval else []
-    extra += [f"ceiling `{c.ceiling}`"] if c.ceiling else []
-    extra += [f"n = `{c.sample_size[0]}` {c.sample_size[1]}"] if c.sample_size else []
-    extra += [f"n/a while `{c.resolved_by}` is too coarse"] if c.resolved_by else []
-    extra += ["no ± sd"] if not c.spread and c.kind not in ("key", "text", "verdict") else []
-    gate = "" if c.gate is None else f"{c.gate} {c.tolerance:g}" + (f" ({c.gate_reason})" if c.gate_reason else "")
-    return [f"`{c.name}`", c.kind, source, shown, "; ".join(extra), gate, c.description]
-
-
-def write_glossary(path: str | Path = DOC) -> Path:
-    """Write docs/columns.md (or `path`) from the catalogue, atomically."""
-    atomic_write_text(path, glossary_markdown())
-    return Path(path)
-
-
-if __name__ == "__main__":  # python -m reports.columns [PATH]: writes, prints nothing (only run_audit.py draws)
-    write_glossary(*sys.argv[1:2])

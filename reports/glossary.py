@@ -1,11 +1,22 @@
-"""The hand-written prose of docs/columns.md: what a column's one line cannot say (how each audit and
-attack is played, which rule picks a headline, what a diverged row keeps).
+"""docs/columns.md, the column glossary: its hand-written prose (what a column's one line cannot say:
+how each audit and attack is played, which rule picks a headline, what a diverged row keeps) around
+one table line per record of `reports.columns.CATALOGUE`.
 
-docs/columns.md is generated (`python -m reports.columns`): this prose, then one line per
-record of `reports.columns.CATALOGUE`. Edit the text here, never the generated file. Its numbered
+docs/columns.md is generated (`python -m reports.glossary`, or `python run_audit.py --write-notes`).
+Edit the text here, never the generated file. Its numbered
 headings are cited as `docs/columns.md section N`; the catalogue's descriptions cite them too.
 """
 from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from core.io import atomic_write_text
+from reports import columns
+from reports.columns import GATES, KINDS, Column, check_catalogue
+
+DOC = Path(__file__).resolve().parents[1] / "docs" / "columns.md"
+REGENERATE = "python -m reports.glossary"
 
 INTRO = """\
 One row per (defense, eps) of a run; `table.csv` has every column below, in this order, and `table.md` /
@@ -174,3 +185,44 @@ a `note:` line per such row on stderr, and exits 0.
 - The plots of ATE and MIA AUC against eps mark a diverged point with an x at the top of the axes.
 - A diverged job is cached like any other (its row is deterministic); a diverged model never is.
 """
+
+
+def glossary_markdown(catalogue: tuple[Column, ...] | None = None) -> str:
+    """docs/columns.md: the fixed prose of reports/glossary.py around one table line per column."""
+    cs = columns.CATALOGUE if catalogue is None else catalogue  # read at call time: a patched catalogue counts
+    check_catalogue(cs)
+    lines = [f"<!-- generated from reports/columns.py and reports/glossary.py by `{REGENERATE}`:"
+             " edit those, not this file -->", "", "# Table columns", "", INTRO,
+             "## 1. Every column", "", "Each column's kind:", ""]
+    lines += [f"- `{k}`: {v}" for k, v in KINDS.items()]
+    lines += ["", "The CI gate (`reports/check.py`) tracks the columns with a direction:", ""]
+    lines += [f"- `{k}`: {v}" for k, v in GATES.items()]
+    lines += ["", "The tolerance below is the baseline's with one seed; with several seeds it is the larger of it and "
+              "3 sd across the seeds.", "",
+             "| column | kind | from (component, metric) | shown in | shown with | CI gate | meaning |",
+             "|---|---|---|---|---|---|---|"]
+    lines += ["| " + " | ".join(cell.replace("|", "\\|") for cell in _glossary_cells(c)) + " |" for c in cs]
+    return "\n".join(lines) + "\n\n" + DETAILS
+
+
+def _glossary_cells(c: Column) -> list[str]:
+    source = (f"`{c.source[0]}` `{c.source[1]}`" if c.source
+              else "row key" if c.kind == "key" else "counted by the table")
+    shown = ", ".join(["csv"] + ["summary"] * (c.summary_at is not None) + ["status"] * (c.status_at is not None))
+    extra = [f"95 % interval `{c.interval[0]}`, `{c.interval[1]}`"] if c.interval else []
+    extra += [f"ceiling `{c.ceiling}`"] if c.ceiling else []
+    extra += [f"n = `{c.sample_size[0]}` {c.sample_size[1]}"] if c.sample_size else []
+    extra += [f"n/a while `{c.resolved_by}` is too coarse"] if c.resolved_by else []
+    extra += ["no ± sd"] if not c.spread and c.kind not in ("key", "text", "verdict") else []
+    gate = "" if c.gate is None else f"{c.gate} {c.tolerance:g}" + (f" ({c.gate_reason})" if c.gate_reason else "")
+    return [f"`{c.name}`", c.kind, source, shown, "; ".join(extra), gate, c.description]
+
+
+def write_glossary(path: str | Path = DOC) -> Path:
+    """Write docs/columns.md (or `path`) from the catalogue, atomically."""
+    atomic_write_text(path, glossary_markdown())
+    return Path(path)
+
+
+if __name__ == "__main__":  # python -m reports.glossary [PATH]: writes, prints nothing (only run_audit.py draws)
+    write_glossary(*sys.argv[1:2])

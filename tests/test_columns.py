@@ -12,7 +12,8 @@ from core.errors import ConfigError
 from core.results import Row, read_rows
 from core.schema import MIA_AUC, TRA
 from reports.check import check, make_baseline
-from reports.columns import CATALOGUE, DOC, Column, check_catalogue, glossary_markdown, views, write_glossary
+from reports.columns import CATALOGUE, Column, check_catalogue, views
+from reports.glossary import DOC, glossary_markdown, write_glossary
 from reports.table import build_table, status_line, to_csv, to_latex, to_markdown
 
 GOLDEN = Path(__file__).parent / "golden"
@@ -20,11 +21,11 @@ GOLDEN = Path(__file__).parent / "golden"
 
 def test_docs_columns_md_is_what_the_catalogue_gives(tmp_path: Path) -> None:
     text = DOC.read_text(encoding="utf-8")
-    assert text == glossary_markdown(), "docs/columns.md is stale: run python -m reports.columns"
+    assert text == glossary_markdown(), "docs/columns.md is stale: run python -m reports.glossary"
     planted = text.replace("balanced accuracy at a threshold", "balanced accuracy at some threshold", 1)
     assert planted != text and planted != glossary_markdown()  # a hand edit of the generated file is caught
     assert write_glossary(tmp_path / "columns.md").read_text(encoding="utf-8") == text
-    assert text.startswith("<!-- generated from reports/columns.py") and "`python -m reports.columns`" in text
+    assert text.startswith("<!-- generated from reports/columns.py") and "`python -m reports.glossary`" in text
     for c in CATALOGUE:  # one line per column, with its description
         assert f"| `{c.name}` | {c.kind} |" in text and c.description in text
 
