@@ -20,15 +20,8 @@ from defenses import BUILTIN
 from pipeline.config import AuditConfig
 from pipeline.run import read_config, settings_differ
 from reports.glossary import glossary_markdown
-from reports.notes import (
-    KeptFolder,
-    block_specs,
-    folder_notes,
-    index_markdown,
-    read_provenance,
-    replace_blocks,
-    rows_block,
-)
+from reports.headline import block_specs, replace_blocks, rows_block
+from reports.notes import KeptFolder, folder_notes, index_markdown, read_provenance
 from reports.table import build_table
 
 RESULTS = "results"
@@ -106,7 +99,8 @@ def render_block(spec: str, folders: list[KeptFolder]) -> str:
         rows = [r for r in rows if r.eps_target is None or r.eps_target == eps]
         used = {(r.defense, r.eps_target) for r in rows}
         chosen = [f for f in chosen if any((r.defense, r.eps_target) in used for r in f.rows)]
-    return rows_block(chosen, build_table(_order(rows)), source)
+    stale = {(r.defense, r.eps_target) for f in chosen if not f.current for r in f.rows}
+    return rows_block(build_table(_order(rows)), source, n_folders=len(chosen), stale=stale)
 
 
 def render_all(repo: Path, resolve: Resolve) -> dict[Path, str]:

@@ -1,5 +1,5 @@
-"""Notes that write themselves: a kept run folder's NOTES.md, the index of kept folders, and the
-generated blocks of the README and docs/ (docs/results.md says how they are used).
+"""Notes that write themselves: a kept run folder's provenance, its NOTES.md and the index of kept
+folders (docs/results.md says how they are used; the headline table is reports/headline.py's).
 
 Every text here is a pure function of a folder's own files (`config.json`, `results.jsonl`,
 `provenance.json`), so regenerating it gives the same bytes, and a test can tell a hand-edited
@@ -12,19 +12,16 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import re
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from core.io import atomic_write_text
 from core.results import Row
+from core.schema import DIVERGED, JOB_FROM_CACHE, RUN, WALL_S
+from reports.headline import Cell, count, headline_table
 from reports.table import build_table, row_label
 
-Cell = float | str | None
 GENERATOR = "python run_audit.py --write-notes"
-BEGIN = re.compile(r"<!-- begin generated: (?P<spec>[^>]*?) -->\n")
-END = "<!-- end generated -->"
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -59,81 +56,9 @@ def write_provenance(out_dir: str | Path, provenance: dict[str, Any]) -> None:
     atomic_write_text(Path(out_dir) / "provenance.json", json.dumps(provenance, indent=2, sort_keys=True) + "\n")
 
 
-# -- cells -------------------------------------------------------------------------------------------
-def _num(v: Cell, digits: int) -> str:
-    return "--" if not isinstance(v, int | float) or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
-
-
-def _pm(row: dict[str, Cell], col: str, digits: int, scale: float = 1.0) -> str:
-    """The mean, and '± sd' over seeds where the row has several."""
-    v = row.get(col)
-    if not isinstance(v, int | float):
-        return "--"
-    text = _num(scale * v, digits)
-    std = row.get(col + "_std")
-    return text + (f" ± {_num(scale * std, digits)}" if isinstance(std, int | float) else "")
-
-
-def _interval(row: dict[str, Cell], col: str, digits: int, scale: float = 1.0) -> str:
-    lo, hi = row.get(col + "_lo"), row.get(col + "_hi")
-    if not (isinstance(lo, int | float) and isinstance(hi, int | float)):
-        return ""
-    return f" [{_num(scale * lo, digits)}, {_num(scale * hi, digits)}]"
-
-
-def _count(v: Cell) -> str:
-    return f"{v:.0f}" if isinstance(v, int | float) else "--"
-
-
-def _bound(row: dict[str, Cell], col: str) -> str:
-    return f"{_pm(row, col, 2)} ({_num(row.get(col + '_max'), 2)})"
-
-
-HEADLINE_HEAD = ("defense", "unit", "eps", "claim: run / step", "step eps_lb (ceiling)", "verdict",
-                 "one-run eps_lb (ceiling)", "verdict", "MIA: attack, AUC [95 %], n", "memorisation [95 %]",
-                 "GIA success % [95 %] of n",
-                 "TRA advantage, points [95 %], p, n", "ATE, bank mean (sd), m", "naive ATE, m")
-
-
-def headline_cells(row: dict[str, Cell]) -> list[str]:
-    """One row of the headline table: the claim, both audits with their ceilings, the three attack
-    families with intervals and sample sizes, and utility against the constant-speed baseline."""
-    if row.get("diverged"):
-        tail = [f"diverged: {row['diverged']}"] + [""] * 5
-    else:
-        mia = "--" if row.get("mia_auc") is None else (
-            f"{row.get('mia_attack')} {_pm(row, 'mia_auc', 3)}{_interval(row, 'mia_auc', 3)}, "
-            f"{_count(row.get('mia_nonmembers'))}")
-        mem = "--" if row.get("mem_ratio") is None else f"{_pm(row, 'mem_ratio', 2)}{_interval(row, 'mem_ratio', 2)}"
-        gia = "--" if row.get("gia_success") is None else (
-            f"{_pm(row, 'gia_success', 1, 100)}{_interval(row, 'gia_success', 1, 100)} of {_count(row.get('gia_n'))}")
-        tra = "--" if row.get("tra_advantage") is None else (
-            f"{_pm(row, 'tra_advantage', 1, 100)}{_interval(row, 'tra_advantage', 1, 100)}, "
-            f"{_num(row.get('tra_p'), 3)}, {_count(row.get('tra_n'))}")
-        ate = "--" if row.get("ate") is None else f"{_pm(row, 'ate', 2)} ({_num(row.get('ate_sd'), 2)})"
-        tail = [mia, mem, gia, tra, ate, _num(row.get("ate_naive"), 2)]
-    claim = "--" if row.get("eps_claimed") in (None, "inf") else (
-        f"{_num(row.get('eps_claimed'), 3)} / {_num(row.get('eps_step_claimed'), 2)}")
-    eps = "--" if row.get("eps_target") is None else f"{row['eps_target']:g}"
-    head = [f"`{row['defense']}`", str(row.get("privacy_unit") or "--"), eps, claim, _bound(row, "eps_lb_step"),
-            str(row.get("verdict_step") or "--"), _bound(row, "eps_lb_onerun"), str(row.get("verdict_onerun") or "--")]
-    return head + tail
-
-
-def markdown_table(head: tuple[str, ...], body: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
-    return "\n".join(lines + ["| " + " | ".join(cells) + " |" for cells in body]) + "\n"
-
-
-def headline_table(table: list[dict[str, Cell]], marks: dict[tuple[str, float | None], str] | None = None) -> str:
-    """The headline table of table rows; `marks` appends a footnote mark to a row's defense."""
-    body = []
-    for row in table:
-        cells = headline_cells(row)
-        mark = (marks or {}).get((str(row["defense"]), row["eps_target"]), "")
-        cells[0] += mark
-        body.append(cells)
-    return markdown_table(HEADLINE_HEAD, body)
+def wall_s(rows: list[Row] | tuple[Row, ...]) -> float:
+    """The rows' jobs' wall seconds, summed (`run/wall_s`)."""
+    return sum(r.value for r in rows if (r.component, r.metric) == WALL_S and isinstance(r.value, float))
 
 
 # -- a folder's notes --------------------------------------------------------------------------------
@@ -167,8 +92,8 @@ def _job_caveats(rows: list[Row]) -> list[str]:
     for (defense, eps, seed), v in by_job.items():
         label = f"{row_label(defense, eps)} (seed {seed})"
         notes = []
-        if v.get(("run", "diverged")):
-            notes.append(f"training diverged: {v[('run', 'diverged')]}")
+        if v.get(DIVERGED):
+            notes.append(f"training diverged: {v[DIVERGED]}")
         for comp, name in (("audit.step", "step audit"), ("audit.onerun", "one-run audit")):
             lb, ceiling = v.get((comp, "eps_lb")), v.get((comp, "max_certifiable"))
             claim = v.get((comp, "eps_claimed"))
@@ -185,12 +110,12 @@ def _job_caveats(rows: list[Row]) -> list[str]:
         if unresolved:
             notes.append(f"MIA's smallest resolvable FPR is {100 * fpr_min:.2f} %: TPR at "
                          f"{' and '.join(unresolved)} FPR is n/a")
-        if v.get(("run", "job_from_cache")):
+        if v.get(JOB_FROM_CACHE):
             notes.append("the job was read from the cache: its numbers and wall time are those of the run that "
                          "computed it")
-        n_models, cached = v.get(("run", "n_models")), v.get(("run", "models_from_cache"))
+        n_models, cached = v.get((RUN, "n_models")), v.get((RUN, "models_from_cache"))
         if isinstance(cached, int | float) and cached > 0:
-            notes.append(f"{cached:.0f} of {_count(n_models)} bank models came from the cache")
+            notes.append(f"{cached:.0f} of {count(n_models)} bank models came from the cache")
         if notes:
             out.append(f"- {label}: " + "; ".join(notes))
     return out
@@ -201,12 +126,12 @@ def _sizes(table: list[dict[str, Cell]]) -> list[str]:
     for row in table:
         parts = []
         if row.get("mia_nonmembers") is not None:
-            parts.append(f"MIA {_count(row['mia_nonmembers'])} non-member scores from "
-                         f"{_count(row.get('mia_nonmember_recordings'))} recordings")
+            parts.append(f"MIA {count(row['mia_nonmembers'])} non-member scores from "
+                         f"{count(row.get('mia_nonmember_recordings'))} recordings")
         if row.get("gia_n") is not None:
-            parts.append(f"GIA {_count(row['gia_n'])} windows")
+            parts.append(f"GIA {count(row['gia_n'])} windows")
         if row.get("tra_n") is not None:
-            parts.append(f"TRA {_count(row['tra_n'])} segment pairs")
+            parts.append(f"TRA {count(row['tra_n'])} segment pairs")
         if parts:
             out.append(f"- {row_label(str(row['defense']), row['eps_target'])}: " + ", ".join(parts))
     return out
@@ -218,7 +143,6 @@ def folder_notes(folder: KeptFolder) -> str:
     run = cfg.get("run", {}) if isinstance(cfg.get("run"), dict) else {}
     rows = list(folder.rows)
     table = build_table(rows)
-    wall = [r.value for r in rows if (r.component, r.metric) == ("run", "wall_s") and isinstance(r.value, float)]
     seeds = sorted({r.seed for r in rows})
     lines = [f"# `{folder.path}`", "",
              f"Generated by `{GENERATOR}` from this folder's config.json, results.jsonl and provenance.json. "
@@ -226,7 +150,8 @@ def folder_notes(folder: KeptFolder) -> str:
     lines += _provenance_lines(folder)
     lines += [f"- profile: {cfg.get('profile', 'not recorded')}; defenses: {', '.join(run.get('defenses', []))}; "
               f"eps: {', '.join(f'{e:g}' for e in run.get('eps', []))}; run seeds: {', '.join(map(str, seeds))}",
-              f"- wall time: {sum(wall):.0f} s over {len(wall)} job(s) (`run/wall_s` in results.jsonl)", "",
+              f"- wall time: {wall_s(rows):.0f} s over {sum((r.component, r.metric) == WALL_S for r in rows)} job(s) "
+              "(`run/wall_s` in results.jsonl)", "",
               "## Results", "", headline_table(table).rstrip("\n"), "",
               "Every column of every row: `table.md`, `table.csv`, `table.tex`; every number: `results.jsonl`. "
               "Columns: docs/columns.md.", "", "## Sample sizes", ""]
@@ -257,48 +182,11 @@ def index_markdown(folders: list[KeptFolder], root: str) -> str:
              "| folder | profile | jobs | seeds | wall time, s | settings | notes |", "|---|---|---|---|---|---|---|"]
     for f in folders:
         jobs = sorted({row_label(r.defense, r.eps_target) for r in f.rows})
-        wall = sum(r.value for r in f.rows if (r.component, r.metric) == ("run", "wall_s")
-                   and isinstance(r.value, float))
         seeds = sorted({r.seed for r in f.rows})
         rel = f.path[len(root) + 1:] if f.path.startswith(root + "/") else f.path
         lines.append(f"| `{rel}` | {f.config.get('profile', '--')} | {', '.join(jobs)} | "
-                     f"{', '.join(map(str, seeds))} | {wall:.0f} | {_status(f)} | [NOTES.md]({rel}/NOTES.md) |")
+                     f"{', '.join(map(str, seeds))} | {wall_s(f.rows):.0f} | {_status(f)} | "
+                     f"[NOTES.md]({rel}/NOTES.md) |")
     current = sum(f.current for f in folders)
     lines += ["", f"{current} of {len(folders)} folders are current."]
-    return "\n".join(lines) + "\n"
-
-
-# -- generated blocks --------------------------------------------------------------------------------
-def replace_blocks(text: str, render: Callable[[str], str]) -> str:
-    """Every `<!-- begin generated: SPEC -->` ... `<!-- end generated -->` block of `text` with its
-    body replaced by `render(SPEC)`; ValueError names a block that is not closed."""
-    out, at = [], 0
-    for m in BEGIN.finditer(text):
-        if m.start() < at:
-            continue
-        end = text.find(END, m.end())
-        if end < 0:
-            raise ValueError(f"generated block {m.group('spec')!r} has no {END!r}")
-        out += [text[at:m.end()], render(m.group("spec").strip())]
-        at = end
-    return "".join(out) + text[at:]
-
-
-def block_specs(text: str) -> list[str]:
-    return [m.group("spec").strip() for m in BEGIN.finditer(text)]
-
-
-def rows_block(folders: list[KeptFolder], table: list[dict[str, Cell]], source: str) -> str:
-    """A generated block: the headline table of `table` (rows of `folders`), with the folders it
-    comes from and a mark on every row whose folder was made with older settings."""
-    stale = {(r.defense, r.eps_target) for f in folders if not f.current for r in f.rows}
-    marks = {k: " †" for k in stale}
-    lines = [f"From the kept folders under `{source}` ({len(folders)} folders; how each was made: its NOTES.md, "
-             f"listed in results/README.md). One line per (defense, eps); `n` is the sample size behind each rate, "
-             "the ceiling in brackets is the largest bound the audit could certify.", "",
-             headline_table(table, marks).rstrip("\n")]
-    if stale:
-        lines += ["", "† from a folder whose settings differ from what its command gives today, or cannot be "
-                  "compared with it (results/README.md says which and why); re-run the folder's command to "
-                  "measure it with today's code."]
     return "\n".join(lines) + "\n"

@@ -120,12 +120,15 @@ def _summary_rows(table: list[dict[str, Cell]]) -> list[list[str]]:
     return out
 
 
+def markdown_table(head: list[str] | tuple[str, ...], body: list[list[str]]) -> str:
+    """A Markdown table: the header, the rule, one line per row of cells."""
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
+    return "\n".join(lines + ["| " + " | ".join(cells) + " |" for cells in body]) + "\n"
+
+
 def to_markdown(table: list[dict[str, Cell]]) -> str:
     v = views()
-    head = [c + (" (%)" if c in v.fractions else "") for c in v.summary]
-    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
-    lines += ["| " + " | ".join(r) + " |" for r in _summary_rows(table)]
-    return "\n".join(lines) + "\n"
+    return markdown_table([c + (" (%)" if c in v.fractions else "") for c in v.summary], _summary_rows(table))
 
 
 def _tex_escape(s: str) -> str:

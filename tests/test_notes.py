@@ -15,7 +15,8 @@ import run_audit
 from core.provenance import collect
 from core.results import Row
 from pipeline.notes import render_all, stale_generated
-from reports.notes import END, KeptFolder, block_specs, folder_notes, replace_blocks
+from reports.headline import END, block_specs, replace_blocks
+from reports.notes import KeptFolder, folder_notes
 
 ROOT = Path(__file__).resolve().parents[1]
 README_LIMIT = 15_000
