@@ -29,6 +29,7 @@ import torch
 
 from attacks.bank import Bank, FamilyResult, Recipe
 from attacks.gia.base import Observation, observe
+from attacks.gia.choice import ExtraConfig, HeadlineConfig, known_attacks, release_kind
 from attacks.gia.evaluate import Reference, score_setting, summarize
 from attacks.gia.metrics import chance_rs
 from attacks.gia.registry import GIA_ATTACKS
@@ -37,54 +38,13 @@ from core.backends import LOCAL, Backend
 from core.config import Config, require
 from core.results import Measure
 from core.seeds import derive, np_rng, torch_gen
-from defenses import Defense, DefenseSpec
+from defenses import DefenseSpec
 from targets.data.windows import WindowSet
 from targets.model import build_model
 from targets.train import TrainedModel
 
 CHECKPOINTS = ("early", "final")
 log = logging.getLogger(__name__)
-LOW_RANK, DEFAULT = "low_rank", "default"
-RELEASE_KINDS = (LOW_RANK, DEFAULT)  # what a defense's declared capabilities make of its release
-
-
-def release_kind(defense: Defense) -> str:
-    """`low_rank` when the defense declares that its release lies in a rank-k subspace
-    (`subspace_rank()` not None), else `default`: what the attack choice reads, never a name."""
-    return LOW_RANK if defense.subspace_rank() is not None else DEFAULT
-
-
-def _known_attacks(cfg: Config, field: str, names: tuple[str, ...]) -> None:
-    for a in names:
-        require(a in GIA_ATTACKS, cfg, field, a, f"unknown GIA attack; choose from {sorted(GIA_ATTACKS)}")
-
-
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class HeadlineConfig(Config):
-    """The headline attack per kind of release (`release_kind`)."""
-
-    RENAMED = {"*": DEFAULT}  # the catch-all of the name-keyed form
-
-    low_rank: str = "adaptive"
-    default: str = "invertgrad"
-
-    def validate(self) -> None:
-        for kind in RELEASE_KINDS:
-            _known_attacks(self, kind, (getattr(self, kind),))
-
-
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class ExtraConfig(Config):
-    """Further attacks per kind of release, run on the n_detail windows like `attacks`."""
-
-    low_rank: tuple[str, ...] = ("adaptive",)
-    default: tuple[str, ...] = ()
-
-    def validate(self) -> None:
-        for kind in RELEASE_KINDS:
-            _known_attacks(self, kind, getattr(self, kind))
-
-
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class GiaRunConfig(Config):
     """attacks: run against every defense (on n_detail windows); extra: kind of release -> further
@@ -110,7 +70,7 @@ class GiaRunConfig(Config):
     workers: int = 2
 
     def validate(self) -> None:
-        _known_attacks(self, "attacks", self.attacks)
+        known_attacks(self, "attacks", self.attacks)
         for name, settings in self.attack_settings.items():
             require(name in GIA_ATTACKS, self, "attack_settings", name, f"unknown attack; known {sorted(GIA_ATTACKS)}")
             GIA_ATTACKS[name].config_cls.from_dict(settings)
