@@ -18,7 +18,7 @@ from core.errors import InputError
 from core.results import read_rows
 from defenses import BUILTIN
 from pipeline.config import AuditConfig
-from pipeline.run import read_config, settings_differ
+from pipeline.run import config_from_saved, settings_differ
 from reports.glossary import glossary_markdown
 from reports.headline import block_specs, replace_blocks, rows_block
 from reports.notes import KeptFolder, folder_notes, index_markdown, read_provenance
@@ -56,7 +56,7 @@ def read_folder(repo: Path, folder: Path, resolve: Resolve) -> KeptFolder:
     if not isinstance(argv, list):
         return not_comparable("its command was not recorded")
     try:
-        kept = read_config(folder)
+        kept = config_from_saved(config, folder)
     except InputError as exc:
         return not_comparable(f"today's code cannot read its config: {exc}")
     try:

@@ -129,7 +129,11 @@ def read_run(run_dir: Path) -> tuple[AuditConfig, list[Row], Arrays]:
 def read_config(run_dir: Path) -> AuditConfig:
     """A run folder's config.json, also as an older version wrote it (`migrate_saved`); ConfigError
     naming the folder and why when this version cannot read it."""
-    data = json.loads((run_dir / "config.json").read_text(encoding="utf-8"))
+    return config_from_saved(json.loads((run_dir / "config.json").read_text(encoding="utf-8")), run_dir)
+
+
+def config_from_saved(data: Any, run_dir: Path) -> AuditConfig:
+    """`read_config` of config.json's parsed contents `data` (from the folder `run_dir`)."""
     try:
         data, notes = migrate_saved(data)
         for note in notes:
