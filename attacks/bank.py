@@ -18,7 +18,8 @@ Signals (docs/methods.md section 2.1): the loss and the 2-D residual of every mo
 of the pool recordings, computed once in eval mode (no augmentation, no DropPath) and cached as
 arrays `loss[M, N]`, `resid[M, N, 2]`; with `n_queries` = A > 1 also the losses on A yaw rotations
 of each window (angles 2 pi a / A, the target velocity rotated alike) `aug_loss[M, N, A]`; and the
-losses on the windows of the held-out test recordings, which no model trained on, `pop_loss[M, Z]`.
+losses on the windows of the held-out test recordings, which no model trained on, `pop_loss[M, Z]`
+(with A > 1 also at the A rotations, `pop_aug_loss[M, Z, A]`).
 """
 from __future__ import annotations
 
@@ -166,7 +167,8 @@ def train_bank(recipe: Recipe, windows: WindowSet, splits: Splits, val_idx: np.n
 @dataclasses.dataclass(frozen=True, eq=False)
 class BankSignals:
     """Per-example signals of every model on windows `idx`: loss (M, N), resid (M, N, 2), keep (M, N),
-    optional yaw-query losses aug_loss (M, N, A) and held-out population losses pop_loss (M, Z)."""
+    optional yaw-query losses aug_loss (M, N, A), held-out population losses pop_loss (M, Z) and,
+    with both, the population's yaw-query losses pop_aug_loss (M, Z, A)."""
 
     idx: np.ndarray  # (N,) window indices
     groups: np.ndarray  # (N,) recording index of each window
@@ -175,6 +177,7 @@ class BankSignals:
     keep: np.ndarray
     aug_loss: np.ndarray | None = None
     pop_loss: np.ndarray | None = None
+    pop_aug_loss: np.ndarray | None = None
 
 
 def _losses(models: list[TrainedModel], windows: WindowSet, idx: np.ndarray, yaw: float
@@ -211,9 +214,13 @@ def compute_signals(models: list[TrainedModel], windows: WindowSet, splits: Spli
             hit["aug_loss"] = np.stack([loss, *rotated], axis=-1)  # A x (M, N) -> (M, N, A)
         if population:
             hit["pop_loss"] = _losses(models, windows, pop_idx, 0.0)[0]
+            if n_queries > 1:  # the population gets the same queries, so x and z are scored alike
+                rotated = [_losses(models, windows, pop_idx, 2 * math.pi * a / n_queries)[0]
+                           for a in range(1, n_queries)]
+                hit["pop_aug_loss"] = np.stack([hit["pop_loss"], *rotated], axis=-1)  # A x (M, Z) -> (M, Z, A)
         cache.save_arrays("signals", ck, hit)
     return BankSignals(idx, groups, hit["loss"], hit["resid"], keep, aug_loss=hit.get("aug_loss"),
-                       pop_loss=hit.get("pop_loss"))
+                       pop_loss=hit.get("pop_loss"), pop_aug_loss=hit.get("pop_aug_loss"))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

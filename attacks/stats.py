@@ -173,6 +173,39 @@ def aggregate(scores: np.ndarray, groups: np.ndarray) -> tuple[np.ndarray, np.nd
     return sums / counts, group_ids
 
 
+# how a recording's window scores become one score; the MIA picks one per attack and target on its
+# threshold pseudo-targets (attacks/mia/evaluate.py). "trim20": the mean of the middle 60 %;
+# "top25": the mean of the highest quarter (at least one window)
+AGGREGATIONS = ("mean", "trim20", "top25")
+
+
+def aggregate_by(scores: np.ndarray, groups: np.ndarray, how: str) -> tuple[np.ndarray, np.ndarray]:
+    """Per group (recording), the window scores reduced by `how` (one of `AGGREGATIONS`); returns
+    (group_scores, group_ids), ids sorted ascending. "mean" is `aggregate`."""
+    if how not in AGGREGATIONS:
+        raise ValueError(f"aggregation {how!r}: one of {AGGREGATIONS}")
+    if how == "mean":
+        return aggregate(scores, groups)
+    s = np.asarray(scores, dtype=np.float64).ravel()  # (*) -> (N,)
+    g = np.asarray(groups).ravel()  # (*) -> (N,)
+    if s.shape != g.shape:
+        raise ValueError(f"scores {s.shape} and groups {g.shape} differ in length")
+    group_ids, inverse = np.unique(g, return_inverse=True)
+    order = np.lexsort((s, inverse))  # by group, then ascending score
+    counts = np.bincount(inverse, minlength=group_ids.size)
+    starts = np.r_[0, np.cumsum(counts)[:-1]]
+    rank = np.arange(s.size) - np.repeat(starts, counts)  # 0-based rank of each sorted unit in its group
+    n = counts[inverse[order]]
+    if how == "trim20":
+        cut = np.floor(0.2 * n)
+        use = (rank >= cut) & (rank < n - cut)
+    else:
+        use = rank >= n - np.maximum(1, np.floor(0.25 * n))
+    sums = np.bincount(inverse[order], weights=np.where(use, s[order], 0.0), minlength=group_ids.size)
+    used = np.bincount(inverse[order], weights=use.astype(np.float64), minlength=group_ids.size)
+    return sums / used, group_ids
+
+
 def bootstrap_interval(statistic: Callable[[np.ndarray], float], groups: np.ndarray, *, n_boot: int = 1000,
                        alpha: float = 0.05, rng: np.random.Generator) -> tuple[float, float]:
     """Percentile (1 - alpha) interval of `statistic` under resampling whole groups with replacement.
@@ -201,30 +234,43 @@ def bootstrap_interval(statistic: Callable[[np.ndarray], float], groups: np.ndar
 
 def rate_intervals(scores: np.ndarray, labels: np.ndarray, pred: np.ndarray, groups: np.ndarray, *,
                    fprs: tuple[float, ...], n_boot: int = 1000, alpha: float = 0.05,
-                   rng: np.random.Generator) -> dict[str, tuple[float, float]]:
+                   rng: np.random.Generator, clusters: np.ndarray | None = None) -> dict[str, tuple[float, float]]:
     """Percentile (1 - alpha) intervals of AUC, balanced accuracy of `pred` and TPR at each FPR in
     `fprs`, resampling whole groups (recordings) with replacement.
 
     Same resampling as `bootstrap_interval`, computed with integer weights (how often each unit's
     group was drawn) on one fixed sort of the scores, so a resample costs O(N) instead of a sort.
+    clusters: optional (N,) outer level (the target model that scored each unit): a two-level
+    bootstrap then draws the clusters with replacement and, independently, the groups, and a unit
+    weighs (draws of its cluster) x (draws of its group). The variation between targets then enters
+    the interval instead of being averaged away; groups and clusters are crossed (a recording is
+    scored by several targets), so neither nests in the other.
     Keys: "auc", "success", "tpr_at_<f>" for f in fprs. Resamples without both classes are dropped.
     """
     s, y = _check(scores, labels)
     pred = np.asarray(pred, dtype=bool).ravel()  # (*) -> (N,)
     g = np.asarray(groups).ravel()  # (*) -> (N,)
+    c = None if clusters is None else np.asarray(clusters).ravel()  # (*) -> (N,)
     if pred.shape != s.shape or g.shape != s.shape or n_boot < 1 or not 0 < alpha < 1:
         raise ValueError(f"pred {pred.shape} and groups {g.shape} must match scores {s.shape}; "
                          f"n_boot >= 1 and alpha in (0, 1), got {n_boot}, {alpha}")
+    if c is not None and c.shape != s.shape:
+        raise ValueError(f"clusters {c.shape} must match scores {s.shape}")
     ids, inverse = np.unique(g, return_inverse=True)
+    c_ids, c_inverse = (None, None) if c is None else np.unique(c, return_inverse=True)
     order = np.argsort(-s, kind="stable")
     s_sorted = s[order]
     run = np.r_[0, np.cumsum(s_sorted[1:] != s_sorted[:-1])]  # descending tie-run id of each sorted unit
     n_runs = int(run[-1]) + 1
     y_sorted, pred_sorted, inv_sorted = y[order], pred[order], inverse[order]
+    c_sorted = None if c_inverse is None else c_inverse[order]
     values = np.full((n_boot, 2 + len(fprs)), np.nan)
     for b in range(n_boot):
         counts = np.bincount(rng.integers(0, ids.size, size=ids.size), minlength=ids.size)
         w = counts[inv_sorted].astype(np.float64)  # (N,) weight of each sorted unit
+        if c_sorted is not None:
+            assert c_ids is not None
+            w = w * np.bincount(rng.integers(0, c_ids.size, size=c_ids.size), minlength=c_ids.size)[c_sorted]
         wp = np.bincount(run, weights=w * y_sorted, minlength=n_runs)
         wn = np.bincount(run, weights=w * ~y_sorted, minlength=n_runs)
         n_pos, n_neg = wp.sum(), wn.sum()

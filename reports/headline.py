@@ -48,28 +48,31 @@ def _bound(row: dict[str, Cell], col: str) -> str:
 
 
 HEADLINE_HEAD = ("defense", "unit", "eps", "claim: run / step", "step eps_lb (ceiling)", "verdict",
-                 "one-run eps_lb (ceiling)", "verdict", "MIA: attack, AUC [95 %], n", "memorisation [95 %]",
+                 "one-run eps_lb (ceiling)", "verdict", "MIA: attack, AUC [95 %], n", "MIA per target: mean (min-max)",
+                 "memorisation [95 %]",
                  "GIA success % [95 %] of n",
-                 "TRA advantage, points [95 %], p, n", "ATE, bank mean (sd), m", "naive ATE, m")
+                 "TRA calibrated AUC [95 %], n", "ATE, bank mean (sd), m", "naive ATE, m")
 
 
 def headline_cells(row: dict[str, Cell]) -> list[str]:
     """One row of the headline table: the claim, both audits with their ceilings, the three attack
     families with intervals and sample sizes, and utility against the constant-speed baseline."""
     if row.get("diverged"):
-        tail = [f"diverged: {row['diverged']}"] + [""] * 5
+        tail = [f"diverged: {row['diverged']}"] + [""] * 6
     else:
         mia = "--" if row.get("mia_auc") is None else (
             f"{row.get('mia_attack')} {_pm(row, 'mia_auc', 3)}{_interval(row, 'mia_auc', 3)}, "
             f"{count(row.get('mia_nonmembers'))}")
+        spread = "--" if row.get("mia_auc_target_mean") is None else (
+            f"{_pm(row, 'mia_auc_target_mean', 3)} ({_num(row.get('mia_auc_target_min'), 3)}-"
+            f"{_num(row.get('mia_auc_target_max'), 3)})")
         mem = "--" if row.get("mem_ratio") is None else f"{_pm(row, 'mem_ratio', 2)}{_interval(row, 'mem_ratio', 2)}"
         gia = "--" if row.get("gia_success") is None else (
             f"{_pm(row, 'gia_success', 1, 100)}{_interval(row, 'gia_success', 1, 100)} of {count(row.get('gia_n'))}")
-        tra = "--" if row.get("tra_advantage") is None else (
-            f"{_pm(row, 'tra_advantage', 1, 100)}{_interval(row, 'tra_advantage', 1, 100)}, "
-            f"{_num(row.get('tra_p'), 3)}, {count(row.get('tra_n'))}")
+        tra = "--" if row.get("tra_auc") is None else (
+            f"{_pm(row, 'tra_auc', 3)}{_interval(row, 'tra_auc', 3)}, {count(row.get('tra_n'))}")
         ate = "--" if row.get("ate") is None else f"{_pm(row, 'ate', 2)} ({_num(row.get('ate_sd'), 2)})"
-        tail = [mia, mem, gia, tra, ate, _num(row.get("ate_naive"), 2)]
+        tail = [mia, spread, mem, gia, tra, ate, _num(row.get("ate_naive"), 2)]
     claim = "--" if row.get("eps_claimed") in (None, "inf") else (
         f"{_num(row.get('eps_claimed'), 3)} / {_num(row.get('eps_step_claimed'), 2)}")
     eps = "--" if row.get("eps_target") is None else f"{row['eps_target']:g}"

@@ -90,7 +90,8 @@ MADE_UP = Column(name="tra_made_up", source=(TRA, "made_up"), kind="fraction", s
 def _rows(made_up: float) -> list[Row]:
     def row(component: str, metric: str, value: object) -> Row:
         return Row(defense="dpsgd", eps_target=1.0, seed=0, component=component, metric=metric, value=value)
-    return [row(TRA, "made_up", made_up), row(TRA, "advantage", 0.1), row(TRA, "p", 0.2), row(*MIA_AUC, 0.55)]
+    return [row(TRA, "made_up", made_up), row(TRA, "advantage", 0.1), row(TRA, "auc", 0.61), row(TRA, "p", 0.2),
+            row(*MIA_AUC, 0.55)]
 
 
 def test_one_added_record_is_a_whole_column(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -107,7 +108,7 @@ def test_one_added_record_is_a_whole_column(monkeypatch: pytest.MonkeyPatch) -> 
     md_cells = to_markdown(table).splitlines()[2].split(" | ")
     assert md_cells[md_head.index("tra_made_up (%)")] == "40.0"
     assert r"tra\_made\_up (\%)" in to_latex(table)
-    assert "tra_advantage 10.0 %, tra_made_up 40.0 %, tra_p 0.2" in status_line(_rows(0.4))  # status_at 80 < 85 < 90
+    assert "tra_auc 0.61, tra_made_up 40.0 %, tra_p 0.2" in status_line(_rows(0.4))  # status_at 80 < 85 < 90
     baseline = make_baseline(table, profile="smoke", config_digest="x")
     assert baseline["rows"][0]["metrics"]["tra_made_up"] == {"value": pytest.approx(0.4), "tolerance": 0.05}
     assert check(build_table(_rows(0.44)), baseline).passed

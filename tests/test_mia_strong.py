@@ -24,7 +24,7 @@ from attacks.mia.lira_rec import LiraRec, LiraRecConfig
 from attacks.mia.registry import MIA_ATTACKS
 from attacks.mia.rmia import Rmia, RmiaConfig
 from attacks.mia.run import MiaRunConfig, run_mia
-from attacks.stats import auc
+from attacks.stats import aggregate, auc
 from core.errors import ConfigError
 from pipeline.run import build_config
 
@@ -44,8 +44,10 @@ def grouped(m: int = 8, n_rec: int = 200, per: int = 10, delta: float = 0.1, noi
     base = rng.normal(size=n_rec).repeat(per) + 0.3 * rng.normal(size=n)  # (N,)
     phi = base[None, :, None] + delta * keep[..., None] + noise * rng.normal(size=(m, n, queries))
     aug = np.exp(-phi)  # (M, N, A)
-    pop = np.exp(-(rng.normal(size=400)[None] + noise * rng.normal(size=(m, 400))))  # (M, Z)
-    return Signals(loss=aug[..., 0], keep=keep, aug_loss=aug, groups=np.arange(n) // per, pop_loss=pop)
+    pop_aug = np.exp(-(0.3 * rng.normal(size=400)[None, :, None] + rng.normal(size=400)[None, :, None]
+                       + noise * rng.normal(size=(m, 400, queries))))  # (M, Z, A), phi drawn as a non-member's
+    return Signals(loss=aug[..., 0], keep=keep, aug_loss=aug, groups=np.arange(n) // per, pop_loss=pop_aug[..., 0],
+                   pop_aug_loss=pop_aug)
 
 
 # -- reference balancing -------------------------------------------------------------------------------
@@ -145,6 +147,64 @@ def test_rmia_with_a_heldout_population_scores_nonmembers_uniformly() -> None:
         Rmia(RmiaConfig(population="heldout")).score(dataclasses.replace(sig, pop_loss=None), 0, seed=0)
 
 
+def test_rmia_reads_the_augmented_queries_of_x_and_of_z() -> None:
+    sig = grouped(n_rec=600, per=1, delta=0.25, noise=0.5, seed=5)
+    y = sig.keep[0]
+    auto = Rmia(RmiaConfig(population="heldout")).score(sig, 0, seed=0)
+    first = Rmia(RmiaConfig(population="heldout", queries="first")).score(sig, 0, seed=0)
+    # "first" is the unrotated window alone: the same scores as on signals without the queries
+    bare = dataclasses.replace(sig, aug_loss=None, pop_aug_loss=None)
+    np.testing.assert_array_equal(first, Rmia(RmiaConfig(population="heldout")).score(bare, 0, seed=0))
+    # the queries are read as their mean loss, for the examples and the population alike
+    means = dataclasses.replace(sig, loss=sig.aug_loss.mean(-1), pop_loss=sig.pop_aug_loss.mean(-1),
+                                aug_loss=None, pop_aug_loss=None)
+    np.testing.assert_allclose(auto, Rmia(RmiaConfig(population="heldout")).score(means, 0, seed=0), atol=1e-12)
+    # 4 queries halve the per-query noise (0.5 -> 0.25): analytic window AUCs 0.64 and 0.76 as for LiRA;
+    # 600 windows, sd of an AUC about 0.023: 0.06 apart is 2.6 sd of the difference
+    assert auc(auto, y) > auc(first, y) + 0.06
+    # a non-member's ratio is still distributed like a population point's: scores ~ U(0, 1)
+    assert abs(auto[~y].mean() - 0.5) < 0.06
+    no_pop = dataclasses.replace(sig, pop_aug_loss=None)
+    np.testing.assert_array_equal(Rmia(RmiaConfig(population="heldout")).score(no_pop, 0, seed=0), first)
+    with pytest.raises(ValueError, match="pop_aug_loss"):
+        Rmia(RmiaConfig(population="heldout", queries="mean")).score(no_pop, 0, seed=0)
+    with pytest.raises(ConfigError, match="queries"):
+        RmiaConfig(queries="median")
+
+
+def test_pooled_numbers_keep_each_targets_auc_and_the_chosen_aggregation() -> None:
+    sig = grouped(m=8, n_rec=120, per=8, delta=0.2, noise=0.3, queries=1, seed=6)
+    sig = dataclasses.replace(sig, aug_loss=None, pop_aug_loss=None)
+    targets = [0, 1, 2]
+    loo = leave_one_out(Lira(), sig, targets, n_pseudo=2, n_boot=200)
+    for level in ("window", "recording"):
+        per = [leave_one_out(Lira(), sig, [t], n_pseudo=2, n_boot=200)[level]["auc"] for t in targets]
+        assert loo[level]["auc_target_min"] == pytest.approx(min(per))
+        assert loo[level]["auc_target_max"] == pytest.approx(max(per))
+        assert loo[level]["auc_target_mean"] == pytest.approx(np.mean(per))
+    assert loo["window"]["aggregations"] == ["mean"] * 3
+    assert set(loo["recording"]["aggregations"]) <= {"mean", "trim20", "top25"}
+
+
+def test_recording_aggregation_is_chosen_on_pseudo_targets_without_the_target_labels() -> None:
+    # heavy-tailed window noise (Student t, 1.5 dof): a few wild windows per recording swamp the mean
+    # of LiRA's window scores; the trimmed mean drops them. On the pseudo-targets the AUCs were 0.75
+    # (mean), 0.92 (trim20) and 0.68 (top25)
+    rng = np.random.default_rng(7)
+    m, n_rec, per = 8, 200, 16
+    keep = np.repeat(balanced_keep(m, n_rec, rng), per, axis=1)  # (M, R) -> (M, N)
+    phi = rng.normal(size=n_rec * per)[None] + 0.5 * keep + 0.3 * rng.standard_t(1.5, size=(m, n_rec * per))
+    sig = Signals(loss=np.exp(-np.clip(phi, -30, 30)), keep=keep, groups=np.arange(n_rec * per) // per)
+    got = leave_one_out(Lira(), sig, [0], n_pseudo=3, n_boot=200)["recording"]
+    assert got["aggregations"] == ["trim20"]
+    mean_only = auc(aggregate(Lira().score(sig, 0, seed=0), sig.groups)[0], keep[0][::per])
+    assert got["auc"] > mean_only + 0.05
+    flipped = sig.keep.copy()
+    flipped[0] = ~flipped[0]  # the scored target's labels inverted: the choice must not move
+    again = leave_one_out(Lira(), dataclasses.replace(sig, keep=flipped), [0], n_pseudo=3, n_boot=200)["recording"]
+    assert again["aggregations"] == ["trim20"] and again["auc"] == pytest.approx(1 - got["auc"])
+
+
 # -- intervals and resolution --------------------------------------------------------------------------
 def test_recording_bootstrap_covers_the_null_where_a_window_bootstrap_does_not() -> None:
     rng = np.random.default_rng(4)
@@ -242,15 +302,17 @@ def test_the_bank_size_the_config_asks_for_is_the_one_the_attack_runs_on(name: s
 
     def mia(m: int, delta: float = 0.1) -> dict:
         sig = dataclasses.replace(grouped(m=m, n_rec=60, per=3, delta=delta, queries=1, seed=3), aug_loss=None,
-                                  pop_loss=None)
+                                  pop_loss=None, pop_aug_loss=None)
         return run_mia(_bank(sig), cfg, seed=0).headline()
 
     # ...and at that size it works: a planted leak (members' log loss lower by 1.0, against a per-window
     # noise sd of 0.3 and a recording difficulty sd of 1) is found, and no leak gives chance. Over data
     # seeds 0-3 the leak's AUC was 0.73-0.79 for the loss and shadow attacks, 0.93-1.0 for the others;
-    # the null's 0.44-0.62, with intervals about +-0.05: tolerances 0.65 and 0.5 +- 0.15.
+    # the null's 0.44-0.62: tolerances 0.65 and 0.5 +- 0.15. The interval is two-level (targets, then
+    # recordings): at the smallest bank (`loss`: 2 models, so 2 targets) it spans both targets' AUCs,
+    # and its low end stays above chance only.
     leak, null = mia(need, delta=1.0), mia(need, delta=0.0)
-    assert leak["auc"] > 0.65 and leak["auc_lo"] > 0.6, leak["auc"]
+    assert leak["auc"] > 0.65 and leak["auc_lo"] > 0.5, leak["auc"]
     assert abs(null["auc"] - 0.5) < 0.15 and null["auc_lo"] <= 0.5 <= null["auc_hi"], null["auc"]
     # a bank of one model is refused by BankConfig itself: no attack runs without a shadow model
     refused = (f"MIA attack '{name}' needs a bank of at least {need} models" if need > 2 else

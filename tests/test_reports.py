@@ -36,11 +36,13 @@ def test_csv_has_the_design_columns_in_order_and_fractions_in_unit_interval() ->
     required = ["defense", "eps_target", "delta", "guarantee", "privacy_unit", "eps_claimed", "eps_step_claimed",
                 "eps_lb_onerun", "eps_lb_onerun_max", "eps_lb_step", "eps_lb_step_max", "eps_lb_step_gdp",
                 "verdict_onerun", "verdict_step", "mia_attack", "mia_success", "mia_success_lo", "mia_success_hi",
-                "mia_auc", "mia_auc_lo", "mia_auc_hi", "mia_tpr_1pct", "mia_tpr_1pct_lo", "mia_tpr_1pct_hi",
+                "mia_auc", "mia_auc_lo", "mia_auc_hi", "mia_auc_target_mean", "mia_auc_target_min",
+                "mia_auc_target_max", "mia_aggregation", "mia_tpr_1pct", "mia_tpr_1pct_lo", "mia_tpr_1pct_hi",
                 "mia_tpr_01pct", "mia_fpr_min", "mia_nonmembers", "mia_nonmember_recordings", "mem_ratio",
                 "mem_ratio_lo", "mem_ratio_hi", "mem_loss_member", "mem_loss_nonmember", "mem_member_recordings",
                 "gia_attack",
-                "gia_similarity", "gia_success", "gia_success_lo", "gia_success_hi", "gia_n", "tra_success",
+                "gia_similarity", "gia_success", "gia_success_lo", "gia_success_hi", "gia_n", "tra_auc", "tra_auc_lo",
+                "tra_auc_hi", "tra_success",
                 "tra_success_lo", "tra_success_hi", "tra_advantage", "tra_advantage_lo", "tra_advantage_hi", "tra_n",
                 "tra_p", "ate", "ate_sd", "ate_euclid", "rte", "vel_rmse", "seeds", "wall_s"]
     assert header[:len(required)] == required == list(views().columns)[:len(required)]

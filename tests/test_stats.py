@@ -7,7 +7,9 @@ from scipy import stats
 from sklearn.metrics import roc_auc_score
 
 from attacks.stats import (
+    AGGREGATIONS,
     aggregate,
+    aggregate_by,
     auc,
     balanced_accuracy,
     balanced_accuracy_of,
@@ -183,6 +185,71 @@ def test_rate_intervals_match_explicit_resamples() -> None:
     np.testing.assert_allclose([g[1] for g in got], hi, atol=1e-12)
     with pytest.raises(ValueError, match="groups"):
         rate_intervals(s, y, pred, groups[:-1], fprs=(0.1,), rng=rng)
+
+
+def test_two_level_rate_intervals_match_explicit_resamples() -> None:
+    # targets (clusters) crossed with recordings: each resample draws recordings, then targets, and a
+    # unit appears (draws of its recording) x (draws of its target) times
+    rng = np.random.default_rng(3)
+    n_rec, n_tgt = 25, 4
+    rec = np.tile(np.arange(n_rec), n_tgt)
+    tgt = np.repeat(np.arange(n_tgt), n_rec)
+    y = rng.random(rec.size) < 0.5
+    s = np.round(rng.normal(size=rec.size) + (0.3 + 0.4 * tgt) * y, 1)  # targets leak unequally
+    pred = s > 0.4
+    fast = rate_intervals(s, y, pred, rec, fprs=(0.1,), n_boot=200, rng=np.random.default_rng(5), clusters=tgt)
+    draw = np.random.default_rng(5)
+    vals = []
+    for _ in range(200):
+        c_rec = np.bincount(draw.integers(0, n_rec, size=n_rec), minlength=n_rec)
+        c_tgt = np.bincount(draw.integers(0, n_tgt, size=n_tgt), minlength=n_tgt)
+        idx = np.repeat(np.arange(rec.size), c_rec[rec] * c_tgt[tgt])
+        if y[idx].all() or not y[idx].any():
+            continue
+        vals.append([auc(s[idx], y[idx]), balanced_accuracy_of(pred[idx], y[idx]), tpr_at_fpr(s[idx], y[idx], 0.1)["tpr"]])
+    lo, hi = np.quantile(np.array(vals), [0.025, 0.975], axis=0)
+    got = [fast[k] for k in ("auc", "success", "tpr_at_0.1")]
+    np.testing.assert_allclose([g[0] for g in got], lo, atol=1e-12)
+    np.testing.assert_allclose([g[1] for g in got], hi, atol=1e-12)
+    with pytest.raises(ValueError, match="clusters"):
+        rate_intervals(s, y, pred, rec, fprs=(), rng=rng, clusters=tgt[:-1])
+
+
+def test_two_level_interval_holds_the_spread_between_targets() -> None:
+    # 8 targets, half leak strongly and half not at all: the pooled AUC's recording-only interval
+    # hides that the leak depends on the target; the two-level one is wider by a stated margin
+    rng = np.random.default_rng(11)
+    n_rec, n_tgt = 200, 8
+    rec = np.tile(np.arange(n_rec), n_tgt)
+    tgt = np.repeat(np.arange(n_tgt), n_rec)
+    y = np.tile(rng.random(n_rec) < 0.5, n_tgt)
+    s = rng.normal(size=rec.size) + np.where(tgt % 2 == 0, 1.5, 0.0) * y
+    pred = s > 0.5
+    one = rate_intervals(s, y, pred, rec, fprs=(), n_boot=400, rng=np.random.default_rng(1))
+    two = rate_intervals(s, y, pred, rec, fprs=(), n_boot=400, rng=np.random.default_rng(1), clusters=tgt)
+    assert (two["auc"][1] - two["auc"][0]) > 1.5 * (one["auc"][1] - one["auc"][0])
+
+
+@pytest.mark.parametrize("how", AGGREGATIONS)
+def test_aggregate_by_matches_a_per_group_loop(how: str) -> None:
+    rng = np.random.default_rng(4)
+    s, g = rng.random(300), rng.integers(0, 17, size=300)
+    got, ids = aggregate_by(s, g, how)
+    want = []
+    for i in ids:
+        x = np.sort(s[g == i])
+        n = x.size
+        if how == "mean":
+            want.append(x.mean())
+        elif how == "trim20":
+            cut = int(np.floor(0.2 * n))
+            want.append(x[cut:n - cut].mean())
+        else:
+            want.append(x[n - max(1, int(np.floor(0.25 * n))):].mean())
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    np.testing.assert_array_equal(ids, np.unique(g))
+    with pytest.raises(ValueError, match="aggregation"):
+        aggregate_by(s, g, "median")
 
 
 def test_bootstrap_covers_the_mean_of_clustered_data() -> None:

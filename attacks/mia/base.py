@@ -3,7 +3,8 @@
 Signals hold, for M models and N examples (windows), the loss `loss[m, n]`, optionally the residual
 `resid[m, n, :] = prediction - target`, the losses of A yaw-rotated queries `aug_loss[m, n, a]`, the
 recording of each example `groups[n]`, the losses on a held-out population `pop_loss[m, z]` (windows
-in no model's training set), and the training mask `keep[m, n]`. An attack scores the examples for
+in no model's training set) and, with A queries, at the same rotations `pop_aug_loss[m, z, a]`, and
+the training mask `keep[m, n]`. An attack scores the examples for
 one target model t from the target's own signals (a `Query`) and the *other* M - 1 models as its
 reference models (trained under the same defense, docs/methods.md section 1.1).
 
@@ -39,7 +40,7 @@ from core.config import Config
 from core.errors import ConfigError
 from core.seeds import np_rng
 
-OPTIONAL = ("resid", "aug_loss", "groups", "pop_loss")  # signals an attack may require
+OPTIONAL = ("resid", "aug_loss", "groups", "pop_loss", "pop_aug_loss")  # signals an attack may require
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -60,6 +61,7 @@ class Signals:
     resid: optional (M, N, D) residuals. aug_loss: optional (M, N, A) losses of A yaw-rotated queries
     (query 0 is the unrotated window). groups: optional (N,) recording of each example.
     pop_loss: optional (M, Z) losses on Z population windows that are in no model's training set.
+    pop_aug_loss: optional (M, Z, A) their yaw-query losses (query 0 unrotated), given with pop_loss.
     valid: optional (M, N) bool, the entries an attack may use (None: all); set by `balance`.
     """
 
@@ -69,6 +71,7 @@ class Signals:
     aug_loss: np.ndarray | None = None
     groups: np.ndarray | None = None
     pop_loss: np.ndarray | None = None
+    pop_aug_loss: np.ndarray | None = None
     valid: np.ndarray | None = None
 
     def __post_init__(self) -> None:
@@ -112,6 +115,13 @@ class Signals:
             if not np.all(np.isfinite(z)) or np.any(z < 0):
                 raise ValueError("pop_loss must be finite and >= 0")
             set_(self, "pop_loss", z)
+        if self.pop_aug_loss is not None:
+            za = np.asarray(self.pop_aug_loss, dtype=np.float64)
+            if self.pop_loss is None or za.ndim != 3 or za.shape[:2] != self.pop_loss.shape or za.shape[2] < 1:
+                raise ValueError(f"pop_aug_loss {za.shape} must be (M, Z, A) with (M, Z) that of pop_loss")
+            if not np.all(np.isfinite(za)) or np.any(za < 0):
+                raise ValueError("pop_aug_loss must be finite and >= 0")
+            set_(self, "pop_aug_loss", za)
 
     @property
     def n_models(self) -> int:
@@ -139,7 +149,7 @@ class Signals:
 
         return Signals(loss=self.loss[idx], keep=self.keep[idx], resid=rows(self.resid),
                        aug_loss=rows(self.aug_loss), groups=self.groups, pop_loss=rows(self.pop_loss),
-                       valid=rows(self.valid))
+                       pop_aug_loss=rows(self.pop_aug_loss), valid=rows(self.valid))
 
     def without(self, model: int) -> Signals:
         """All models except `model`."""
@@ -154,6 +164,7 @@ class Query:
     resid: np.ndarray | None  # (N, D)
     aug_loss: np.ndarray | None  # (N, A)
     pop_loss: np.ndarray | None  # (Z,)
+    pop_aug_loss: np.ndarray | None = None  # (Z, A)
 
     @classmethod
     def of(cls, signals: Signals, target: int) -> Query:
@@ -161,7 +172,7 @@ class Query:
             return None if x is None else x[target]
 
         return cls(loss=signals.loss[target], resid=row(signals.resid), aug_loss=row(signals.aug_loss),
-                   pop_loss=row(signals.pop_loss))
+                   pop_loss=row(signals.pop_loss), pop_aug_loss=row(signals.pop_aug_loss))
 
 
 def _rank_within(mask: np.ndarray, priority: np.ndarray) -> np.ndarray:
@@ -194,7 +205,8 @@ def balance(refs: Signals, rng: np.random.Generator) -> Signals:
         return np.where(mask, x, np.nan)
 
     return Signals(loss=masked(refs.loss), keep=refs.keep & valid, resid=masked(refs.resid),
-                   aug_loss=masked(refs.aug_loss), groups=refs.groups, pop_loss=refs.pop_loss, valid=valid)
+                   aug_loss=masked(refs.aug_loss), groups=refs.groups, pop_loss=refs.pop_loss,
+                   pop_aug_loss=refs.pop_aug_loss, valid=valid)
 
 
 def balance_rng(seed: int, n_models: int, target: int) -> np.random.Generator:

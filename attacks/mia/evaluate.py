@@ -27,7 +27,9 @@ import numpy as np
 
 from attacks.mia.base import MiaAttack, Signals
 from attacks.stats import (
+    AGGREGATIONS,
     aggregate,
+    aggregate_by,
     auc,
     balanced_accuracy_of,
     rate_intervals,
@@ -54,9 +56,11 @@ def shadow_scores(
     return [(attack.score(sub, p, seed=seed), sub.keep[p]) for p in range(n)]
 
 
-def _group(scores: np.ndarray, labels: np.ndarray, groups: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Recording-level (mean) scores and labels; labels must be constant per recording."""
-    g_scores, ids = aggregate(scores, groups)
+def _group(scores: np.ndarray, labels: np.ndarray, groups: np.ndarray, how: str = "mean"
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Recording-level scores (window scores reduced by `how`, `attacks.stats.AGGREGATIONS`) and
+    labels; labels must be constant per recording."""
+    g_scores, ids = aggregate_by(scores, groups, how)
     g_frac, _ = aggregate(labels.astype(np.float64), groups)
     mixed = (g_frac > 0) & (g_frac < 1)
     if mixed.any():
@@ -77,6 +81,7 @@ class Scored:
     threshold: float
     shadow_success: float
     shadow_auc: float
+    aggregation: str = "mean"  # how the recording level reduced the window scores (chosen on shadows)
 
 
 def _with_groups(signals: Signals, groups: np.ndarray | None) -> Signals:
@@ -97,27 +102,44 @@ def score_levels(attack: MiaAttack, signals: Signals, target: int, n_pseudo: int
     pseudo = shadow_scores(attack, signals, target, n_pseudo, seed=seed)
     groups = signals.groups
     units = np.arange(signals.n_examples) if groups is None else groups
-    levels = {"window": ((scores, labels, units), pseudo)}
+    levels = {"window": ((scores, labels, units), pseudo, "mean")}
     if groups is not None:
-        g_s, g_y = _group(scores, labels, groups)
-        levels["recording"] = ((g_s, g_y, np.unique(groups)), [_group(s, y, groups) for s, y in pseudo])
+        how = choose_aggregation(pseudo, groups)
+        g_s, g_y = _group(scores, labels, groups, how)
+        levels["recording"] = ((g_s, g_y, np.unique(groups)), [_group(s, y, groups, how) for s, y in pseudo], how)
     out = {}
-    for level, ((s, y, u), shadow) in levels.items():
+    for level, ((s, y, u), shadow, how) in levels.items():
         sh_s = np.concatenate([p[0] for p in shadow])
         sh_y = np.concatenate([p[1] for p in shadow])
         thr = threshold_balanced_accuracy(sh_s, sh_y)
-        out[level] = Scored(s, y, u, thr, balanced_accuracy_of(sh_s >= thr, sh_y), auc(sh_s, sh_y))
+        out[level] = Scored(s, y, u, thr, balanced_accuracy_of(sh_s >= thr, sh_y), auc(sh_s, sh_y), how)
     return out
 
 
+def choose_aggregation(pseudo: Sequence[tuple[np.ndarray, np.ndarray]], groups: np.ndarray) -> str:
+    """The recording aggregation (`AGGREGATIONS`) with the highest pooled recording-level AUC on the
+    threshold pseudo-targets' (scores, labels): shadow models, never the scored target, so the choice
+    reads no label it is scored on. Ties go to the earlier entry ("mean" first)."""
+    best, best_auc = AGGREGATIONS[0], -np.inf
+    for how in AGGREGATIONS:
+        rec = [_group(s, y, groups, how) for s, y in pseudo]
+        a = auc(np.concatenate([r[0] for r in rec]), np.concatenate([r[1] for r in rec]))
+        if a > best_auc + 1e-12:
+            best, best_auc = how, a
+    return best
+
+
 def metrics(scores: np.ndarray, labels: np.ndarray, pred: np.ndarray, units: np.ndarray, *,
-            fprs: Sequence[float], n_boot: int, alpha: float, rng: np.random.Generator) -> dict:
+            fprs: Sequence[float], n_boot: int, alpha: float, rng: np.random.Generator,
+            clusters: np.ndarray | None = None) -> dict:
     """Threshold-free metrics of (scores, labels), balanced accuracy of `pred`, sample sizes, and
-    recording-bootstrap intervals of every rate."""
+    recording-bootstrap intervals of every rate (two-level, targets then recordings, when `clusters`
+    gives each unit's target)."""
     fpr, tpr, _ = roc_curve(scores, labels)
     n_neg = int((~labels).sum())
     fpr_min = 1.0 / n_neg
-    ci = rate_intervals(scores, labels, pred, units, fprs=(*fprs, fpr_min), n_boot=n_boot, alpha=alpha, rng=rng)
+    ci = rate_intervals(scores, labels, pred, units, fprs=(*fprs, fpr_min), n_boot=n_boot, alpha=alpha, rng=rng,
+                        clusters=clusters)
     out: dict = {
         "auc": auc(scores, labels), "auc_lo": ci["auc"][0], "auc_hi": ci["auc"][1],
         "success": balanced_accuracy_of(pred, labels), "success_lo": ci["success"][0],
@@ -145,8 +167,11 @@ def pool(per_target: Sequence[dict[str, Scored]], *, fprs: Sequence[float] = DEF
     """Per level, the metrics of scores and labels pooled over the given targets' `score_levels`.
 
     Each target keeps its own shadow-chosen threshold (its shadows exclude it); "success" is the
-    balanced accuracy of the pooled predictions. The bootstrap resamples recordings, each carrying
-    its scores from every target.
+    balanced accuracy of the pooled predictions. With one target the bootstrap resamples recordings;
+    with several it is two-level: the targets are drawn with replacement, and the recordings
+    (each carrying its scores from every drawn target), so the interval holds the spread between
+    targets that pooling would hide. Each target's own AUC is kept too: `auc_target_mean`, `_min`,
+    `_max` (NaN for a target whose scores hold one class only).
     """
     out: dict = {}
     for i, level in enumerate(per_target[0]):
@@ -155,9 +180,14 @@ def pool(per_target: Sequence[dict[str, Scored]], *, fprs: Sequence[float] = DEF
         y = np.concatenate([r.labels for r in rows])
         u = np.concatenate([r.units for r in rows])
         pred = np.concatenate([r.scores >= r.threshold for r in rows])
+        clusters = None if len(rows) == 1 else np.repeat(np.arange(len(rows)), [r.scores.size for r in rows])
+        own = np.array([auc(r.scores, r.labels) if 0 < r.labels.sum() < r.labels.size else np.nan for r in rows])
         rng = np.random.default_rng([seed, i])
         out[level] = {
-            **metrics(s, y, pred, u, fprs=fprs, n_boot=n_boot, alpha=alpha, rng=rng),
+            **metrics(s, y, pred, u, fprs=fprs, n_boot=n_boot, alpha=alpha, rng=rng, clusters=clusters),
+            **{f"auc_target_{k}": float(f(own)) if np.isfinite(own).any() else float("nan")
+               for k, f in (("mean", np.nanmean), ("min", np.nanmin), ("max", np.nanmax))},
+            "aggregations": [r.aggregation for r in rows],
             "thresholds": [float(r.threshold) for r in rows],
             "shadow_success": float(np.mean([r.shadow_success for r in rows])),
             "shadow_auc": float(np.mean([r.shadow_auc for r in rows])),

@@ -18,6 +18,12 @@ population signals exist. With held-out z, Pr(z) comes from all references (ever
 one is OUT for z, and as many are used as an example's OUT fit has) and the same offline formula;
 held-out z needs the offline mode, since online Pr(x) averages IN and OUT models.
 
+Augmented queries (`queries`): like LiRA, RMIA reads the A yaw-rotated copies of each window. The
+loss of x is the mean of its A query losses, and so is each population window's (`pop_aug_loss`),
+so x and z are scored alike; p_theta is then the geometric mean of the A likelihoods. "auto" does
+this when the signals carry the queries (for held-out z, the population's too) and reads the
+unrotated window otherwise; "mean" requires the queries; "first" reads the unrotated window only.
+
 Departures / choices: tau^2 defaults to the median OUT loss of the reference models (their loss on
 non-member data); all ratios are computed in log space with loss / (2 tau^2) clipped at 700 so that
 p never underflows. Counting uses the strict inequality LR > gamma (gamma = 1
@@ -38,6 +44,7 @@ from core.config import require
 
 _CLIP = 700.0
 POPULATIONS = ("auto", "heldout", "pool")
+QUERIES = ("auto", "mean", "first")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -45,7 +52,8 @@ class RmiaConfig(MiaConfig):
     """mode: "offline" or "online". gamma: LR threshold (> 0). tau2: kernel temperature tau^2 (None:
     median OUT loss of the references). a: offline coefficient used when tune_a is False or there are
     too few references to tune. a_grid: candidates for tuning. tune_models: references playing target.
-    population: "auto", "heldout" or "pool" (the z points).
+    population: "auto", "heldout" or "pool" (the z points). queries: "auto", "mean" or "first" (the
+    yaw queries read, module docstring).
     """
 
     mode: str = "offline"
@@ -56,6 +64,7 @@ class RmiaConfig(MiaConfig):
     a_grid: tuple[float, ...] = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
     tune_models: int = 1
     population: str = "auto"
+    queries: str = "auto"
 
     def validate(self) -> None:
         require(self.mode in ("online", "offline"), self, "mode", self.mode, "must be online or offline")
@@ -68,6 +77,7 @@ class RmiaConfig(MiaConfig):
         )
         require(self.tune_models >= 1, self, "tune_models", self.tune_models, "must be >= 1")
         require(self.population in POPULATIONS, self, "population", self.population, f"one of {POPULATIONS}")
+        require(self.queries in QUERIES, self, "queries", self.queries, f"one of {QUERIES}")
         require(self.population != "heldout" or self.mode == "offline", self, "population", self.population,
                 "held-out z needs mode=offline: online Pr(z) would average OUT models only, Pr(x) IN and OUT")
 
@@ -86,7 +96,27 @@ class Rmia(MiaAttack):
     per_side = False  # one reference of either side gives its likelihood ratio
 
     def requires(self) -> tuple[str, ...]:
-        return ("pop_loss",) if self.config.population == "heldout" else ()
+        need = ("pop_loss",) if self.config.population == "heldout" else ()
+        if self.config.queries == "mean":
+            need += ("aug_loss",) + (("pop_aug_loss",) if self.config.population == "heldout" else ())
+        return need
+
+    def queried(self, query: Query, refs: Signals) -> tuple[Query, Signals]:
+        """The target's and the references' signals with `loss` (and `pop_loss` for held-out z) the
+        mean over the yaw queries, when `queries` reads them (module docstring); else unchanged."""
+        cfg = self.config
+        if cfg.queries == "first" or query.aug_loss is None or refs.aug_loss is None:
+            return query, refs
+        heldout = self._heldout(query, refs)
+        if heldout and (query.pop_aug_loss is None or refs.pop_aug_loss is None):
+            if cfg.queries == "mean":
+                raise ValueError("rmia with queries=mean and held-out z needs the 'pop_aug_loss' signals")
+            return query, refs  # x and z must be read alike
+        pop_q = query.pop_aug_loss.mean(axis=-1) if heldout else query.pop_loss  # (Z, A) -> (Z,)
+        pop_r = refs.pop_aug_loss.mean(axis=-1) if heldout else refs.pop_loss  # (K, Z, A) -> (K, Z)
+        q = dataclasses.replace(query, loss=query.aug_loss.mean(axis=-1), pop_loss=pop_q)  # (N, A) -> (N,)
+        r = dataclasses.replace(refs, loss=refs.aug_loss.mean(axis=-1), pop_loss=pop_r)  # (K, N, A) -> (K, N)
+        return q, r
 
     def tau2(self, refs: Signals) -> float:
         """The kernel temperature tau^2: configured, or the median OUT loss of the references."""
@@ -103,6 +133,7 @@ class Rmia(MiaAttack):
                                                 and query.pop_loss is not None and refs.pop_loss is not None)
 
     def _score(self, query: Query, refs: Signals, rng: np.random.Generator) -> np.ndarray:
+        query, refs = self.queried(query, refs)
         tau2 = self.tau2(refs)
         a = self.tune_a(refs, rng) if self.config.mode == "offline" else self.config.a
         heldout = self._heldout(query, refs)

@@ -4,13 +4,16 @@ docs/methods.md section 2. `run_family` is the family's entry point. The bank's 
 (attacks/bank.py: losses, residuals, yaw-query losses, held-out population losses) become
 `attacks.mia.base.Signals`; each attack in `MiaRunConfig.attacks` is evaluated against the target
 (model 0) and, leave-one-out, against the first `loo_targets` models with the scores pooled
-("pooled" rows), every rate with a recording-bootstrap interval (attacks/mia/evaluate.py).
+("pooled" rows), every rate with a bootstrap interval over targets and recordings, each target's
+own AUC (mean, min, max) beside the pooled one, and the recording aggregation each target's
+pseudo-targets chose (attacks/mia/evaluate.py).
 
 The headline attack of the table is never chosen on the scored targets' labels. With
 `headline = "auto"` it is the attack with the highest AUC at `headline_level` when the models that
 are *not* leave-one-out targets play target in turn (the real target removed from the signals,
 the other models as references): the same kind of shadow evaluation that picks thresholds, on
-models whose scores are not in the headline. Without such models (a bank no larger than
+models whose scores are not in the headline (the `default` and `paper` profiles fix the attack
+instead, so that every row of a grid is read with the same one). Without such models (a bank no larger than
 `loo_targets`) the threshold pseudo-targets of model 0 are used and the rule says so. A fixed
 registry key in `headline` skips the choice. Every attack's numbers stay in results.jsonl.
 """
@@ -83,7 +86,7 @@ class MiaRunConfig(Config):
 def _summary(m: dict[str, Any]) -> dict[str, float]:
     keys = ("auc", "auc_lo", "auc_hi", "success", "success_lo", "success_hi", "advantage", "n_members",
             "n_nonmembers", "n_member_recordings", "n_nonmember_recordings", "fpr_min", "shadow_success",
-            "shadow_auc")
+            "shadow_auc", "auc_target_mean", "auc_target_min", "auc_target_max")
     out = {k: float(m[k]) for k in keys}
     for key, label in (("tpr_at_0.01_fpr", "tpr_1pct"), ("tpr_at_0.001_fpr", "tpr_01pct"),
                        ("tpr_at_fpr_min", "tpr_at_fpr_min")):
@@ -96,7 +99,8 @@ def _summary(m: dict[str, Any]) -> dict[str, float]:
 class MiaResult:
     """numbers[(attack, scope, level)] = summary dict; scope "target" or "pooled". roc[(attack, level)]
     = (fpr, tpr) pooled arrays. best = headline attack name, chosen by `rule`; selection[attack] = the
-    AUC it was chosen on (empty when fixed in advance)."""
+    AUC it was chosen on (empty when fixed in advance). aggregation[attack] = the recording
+    aggregation each pooled target's pseudo-targets chose, as "how x count" text."""
 
     numbers: dict[tuple[str, str, str], dict[str, float]]
     roc: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]]
@@ -104,6 +108,7 @@ class MiaResult:
     level: str
     rule: str
     selection: dict[str, float]
+    aggregation: dict[str, str] = dataclasses.field(default_factory=dict)
 
     def headline(self) -> dict[str, float]:
         return self.numbers[(self.best, "pooled", self.level)]
@@ -111,7 +116,8 @@ class MiaResult:
 
 def _signals(bank: BankSignals, cfg: MiaRunConfig) -> Signals:
     return Signals(loss=bank.loss, keep=bank.keep, resid=bank.resid if cfg.use_resid else None,
-                   aug_loss=bank.aug_loss, groups=bank.groups, pop_loss=bank.pop_loss)
+                   aug_loss=bank.aug_loss, groups=bank.groups, pop_loss=bank.pop_loss,
+                   pop_aug_loss=bank.pop_aug_loss)
 
 
 def run_mia(bank: BankSignals, cfg: MiaRunConfig, *, seed: int) -> MiaResult:
@@ -126,6 +132,7 @@ def run_mia(bank: BankSignals, cfg: MiaRunConfig, *, seed: int) -> MiaResult:
     numbers: dict[tuple[str, str, str], dict[str, float]] = {}
     roc: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
     selection: dict[str, float] = {}
+    aggregation: dict[str, str] = {}
     spare = list(range(len(targets), m))  # models whose scores are not in the pooled numbers
     for name in cfg.attacks:
         attack = cfg.attack(name)
@@ -142,6 +149,9 @@ def run_mia(bank: BankSignals, cfg: MiaRunConfig, *, seed: int) -> MiaResult:
                 selection[name] = selection_auc(attack, signals, [0], pick, seed=seed)[cfg.headline_level]
         except ValueError as exc:  # too few shadow models on one side of some example
             raise ConfigError(f"MIA attack {name!r} cannot run on {m} models ({exc}); raise --shadows") from exc
+        if "recording" in pooled:
+            chosen = pooled["recording"]["aggregations"]
+            aggregation[name] = ", ".join(f"{h} x {chosen.count(h)}" for h in dict.fromkeys(chosen))
         for level in LEVELS:
             numbers[(name, "target", level)] = _summary(one[level])
             numbers[(name, "pooled", level)] = {**_summary(pooled[level]), "n_targets": float(len(targets))}
@@ -153,7 +163,7 @@ def run_mia(bank: BankSignals, cfg: MiaRunConfig, *, seed: int) -> MiaResult:
         rule = (f"highest {cfg.headline_level} AUC on models {pick} playing target (not scored)" if spare else
                 f"highest {cfg.headline_level} AUC on model 0's threshold pseudo-targets {pick}, which are "
                 "also scored leave-one-out targets: the bank has no spare model")
-    return MiaResult(numbers, roc, best, cfg.headline_level, rule, selection)
+    return MiaResult(numbers, roc, best, cfg.headline_level, rule, selection, aggregation)
 
 
 def run_family(bank: Bank, cfg: MiaRunConfig) -> FamilyResult:
@@ -169,6 +179,10 @@ def run_family(bank: Bank, cfg: MiaRunConfig) -> FamilyResult:
             Measure(schema.MIA_BEST, "rule", result.rule)]
     out += [Measure(schema.mia_component(a, "selection", result.level), "auc", v)
             for a, v in result.selection.items()]
+    out += [Measure(schema.mia_component(a, "pooled", "recording"), "aggregation", v)
+            for a, v in result.aggregation.items()]
+    if result.best in result.aggregation and result.level == "recording":
+        out.append(Measure(schema.MIA_BEST, "aggregation", result.aggregation[result.best]))
     mem = memorisation(signals.loss, signals.keep, signals.groups, target=0, n_boot=cfg.n_boot,
                        rng=np_rng(bank.recipe.seed, "mia", "memorisation"))
     out += [Measure(schema.MEMORISATION, k, v) for k, v in mem.items()]

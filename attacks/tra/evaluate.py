@@ -16,7 +16,9 @@ Pooled statistics (every rate has its n and a 95% interval):
   subjects (a pair's two recordings share a subject, and a recording recurs across targets);
 - tra_p: the exact McNemar test of the discordant pairs (it treats pairs as independent, which the
   recurrence of recordings across targets weakens; the bootstrap interval does not assume it);
-- tra_auc: the AUC of the calibrated score, members against non-members, with a subject bootstrap.
+- tra_auc: the AUC of the calibrated score, members against non-members, with a bootstrap over
+  subjects and, with several targets, over the targets too (two-level, as the MIA's): the family's
+  headline, since it is the membership signal; the success rates are recovery (utility) numbers.
 """
 from __future__ import annotations
 
@@ -162,8 +164,11 @@ def pool_games(games: Sequence[TraResult], recordings: Sequence[Recording], cfg:
         scores = np.r_[s_m[ok_m], s_o[ok_o]]
         labels = np.r_[np.ones(ok_m.sum(), bool), np.zeros(ok_o.sum(), bool)]
         groups = np.r_[subject[ok_m], subject[ok_o]]
+        target = np.concatenate([np.full(len(g.pairs), i) for i, g in enumerate(games)])  # (pairs,)
+        clusters = np.r_[target[ok_m], target[ok_o]] if len(games) > 1 else None
         out["tra_auc"] = auc(scores, labels)
-        iv = rate_intervals(scores, labels, scores >= np.median(scores), groups, fprs=(), n_boot=cfg.n_boot, rng=rng)
+        iv = rate_intervals(scores, labels, scores >= np.median(scores), groups, fprs=(), n_boot=cfg.n_boot, rng=rng,
+                            clusters=clusters)
         out["tra_auc_lo"], out["tra_auc_hi"] = iv["auc"]
         out["tra_auc_n"] = float(len(scores))
     else:
