@@ -98,8 +98,9 @@ how many references hold an example.
 - **Resolution:** `mia_fpr_min` = 1 / pooled non-member scores (`mia_nonmembers`, from
   `mia_nonmember_recordings` recordings) is the smallest FPR the sample can tell apart from zero.
   `mia_tpr_1pct` and `mia_tpr_01pct` are n/a (empty in the CSV) when it exceeds 1 % or 0.1 %;
-  `results.jsonl` has the TPR at `mia_fpr_min`. `default` pools about 365 non-member recording scores
-  from all 120 pool recordings (fpr_min about 0.27 %): 1 % is resolved, 0.1 % is not. With 9
+  `results.jsonl` has the TPR at `mia_fpr_min`. `default` pools a non-member score from each of its 8
+  leave-one-out targets for each pool recording it did not train on, a few hundred in all (fpr_min
+  below 1 %, the run's NOTES.md gives it): 1 % is resolved, 0.1 % is not. With 9
   non-member scores, `smoke` resolves neither.
 - **Threat model:** the attacker knows the training recipe and defense, has population data (the
   held-out recordings), trains K-1 shadow models, and queries the target's loss on windows and on yaw

@@ -36,14 +36,18 @@ def test_each_kept_folder_is_readable_and_holds_its_one_job(folder: Path) -> Non
 
 
 def test_a_folder_differs_from_today_by_the_dotted_keys_it_changed(tmp_path: Path) -> None:
+    # the grid was made under an earlier `default`: only the keys planted here may join its list
+    _, before = folder_matches_today(GRID / "dpsgd-eps1")
     folder = tmp_path / "dpsgd-eps1"
     shutil.copytree(GRID / "dpsgd-eps1", folder)
     data = json.loads((folder / "config.json").read_text())
-    data["train"]["epochs"] += 1
+    data["train"]["batch_size"] += 1
     data["defense_settings"] = {"dpsgd": {"max_grad_norm": 2.0}}
     (folder / "config.json").write_text(json.dumps(data))
     matches, differ = folder_matches_today(folder)
-    assert not matches and differ == ["defense_settings.dpsgd.max_grad_norm", "train.epochs"]
+    assert "train.batch_size" not in before and not matches
+    assert sorted(set(differ) - set(before)) == ["defense_settings.dpsgd.max_grad_norm", "train.batch_size"]
+    assert set(before) <= set(differ)
 
 
 def test_an_old_config_is_read_through_the_migration(tmp_path: Path) -> None:

@@ -151,7 +151,7 @@ def test_the_index_lists_a_folder_of_older_settings_as_such(tmp_path: Path) -> N
     texts = render_all(repo, run_audit.resolve_command)
     index = texts[repo / "results" / "README.md"]
     line = next(x for x in index.splitlines() if "`default-grid/dpsgd-eps1`" in x)
-    assert "older settings: 1 differ (`train.epochs`)" in line
+    assert "older settings:" in line and "`train.epochs`" in line
     line = next(x for x in index.splitlines() if "`default-grid/none`" in x)
     assert "not comparable (its command was not recorded)" in line
     readme = texts[repo / "README.md"]
