@@ -112,7 +112,9 @@ def train_step(model: ConvXformer, defense: Defense, opt: torch.optim.Optimizer,
     are averaged per unit, so the defense receives one row per unit.
     With a probe, the picked extra examples' gradients join the batch: as more per-sample rows, or
     with their share of the batch mean (B real and k extra examples: (B mean + sum extra) / (B + k)).
-    A non-finite loss is returned without stepping, so the caller can stop with a clear message.
+    A non-finite loss is returned without stepping, so the caller can stop with a clear message; so is
+    a finite loss whose gradient is not finite (returned as NaN): the defense never sees such a
+    gradient, since an SVD or a norm of it would fail or spread the NaN instead of saying where.
     """
     if defense.per_sample:
         losses, grads = per_sample_gradients(model, x, y, drop_u)
@@ -124,6 +126,8 @@ def train_step(model: ConvXformer, defense: Defense, opt: torch.optim.Optimizer,
         loss, grads = batch_gradient(model, x, y, drop_u)
     if not torch.isfinite(loss):
         return loss
+    if not all(bool(torch.isfinite(g).all()) for g in grads.values()):
+        return torch.full_like(loss, float("nan"))
     if probe is not None and picked_extra is not None and len(picked_extra):  # the picked extra examples
         like = grads if defense.per_sample else {k: g.unsqueeze(0) for k, g in grads.items()}  # shape -> (1, *shape)
         extra = probe.gradients(picked_extra, like, defense)
@@ -265,7 +269,7 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
                                   picked_extra=extra if n_extra else None, groups=groups)
                 if not torch.isfinite(loss):
                     raise TrainingDiverged(
-                        f"training loss became {float(loss)} at epoch {epoch + 1}, step {step + 1} "
+                        f"training loss or its gradient became {float(loss)} at epoch {epoch + 1}, step {step + 1} "
                         f"({label}, defense {defense.name}); lower train.lr or check the data",
                         label, epoch + 1, step + 1, float(loss))
                 if (ratios := defense.clip_ratios()) is not None:  # the real rows; a probe's come last

@@ -10,12 +10,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from helpers import smoke, table
 
 from attacks.bank import bank_diverged
 from core import schema
 from core.errors import TrainingDiverged
 from core.results import Row
+from defenses.registry import BUILTIN, DEFENSES
 from pipeline.families import FAMILIES, Family
 from reports.eps_plots import _mark_diverged, ate_eps_plot, mia_eps_plot, plt
 from reports.table import build_table, diverged_notes, to_markdown
@@ -118,3 +120,37 @@ def test_plots_and_tables_mark_the_diverged_point(tmp_path: Path) -> None:
     assert gani1["ate"] is None and gani1["diverged"].startswith("shadow 4")
     assert "shadow 4 at epoch 5, step 115 (loss nan)" in to_markdown(table)
     assert diverged_notes(rows) == ["gani eps=1 (seed 0): training diverged: shadow 4 at epoch 5, step 115 (loss nan)"]
+
+
+@pytest.mark.parametrize("name", sorted(BUILTIN))
+def test_a_finite_loss_with_a_non_finite_gradient_stops_before_the_defense(name: str, monkeypatch) -> None:
+    # what diverged a `default` GANI bank: the loss was finite, a gradient was not, and the
+    # defense's SVD failed on it in a worker instead of the training reporting where it diverged
+    import targets.train as train
+    from defenses import build_defense
+    from defenses.base import TrainingPlan
+    from targets.model import ModelConfig, build_model
+
+    model = build_model(ModelConfig(variant="pico"), generator=torch.Generator().manual_seed(0))
+    defense = build_defense(name, {}, TrainingPlan(dataset_size=640, batch_size=8, steps=10,
+                                                   eps=1.0 if DEFENSES[name].takes_eps else None, delta=1e-5))
+    x, y = torch.randn(8, 6, 200, generator=torch.Generator().manual_seed(1)), torch.zeros(8, 2)
+    real_ps, real_batch = train.per_sample_gradients, train.batch_gradient
+
+    def poisoned(real):
+        def grads(*args, **kwargs):
+            loss, g = real(*args, **kwargs)
+            first = next(iter(g))
+            return loss, {**g, first: torch.full_like(g[first], float("inf"))}
+        return grads
+
+    monkeypatch.setattr(train, "per_sample_gradients", poisoned(real_ps))
+    monkeypatch.setattr(train, "batch_gradient", poisoned(real_batch))
+    monkeypatch.setattr(defense, "release", lambda *a, **k: pytest.fail("the defense saw a non-finite gradient"))
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    opt = torch.optim.SGD(model.parameters(), lr=0.1)
+    groups = np.arange(8) // 2 if defense.unit_sampling() is not None else None
+    loss = train.train_step(model, defense, opt, x, y, torch.rand(8, model.n_drop), generator=torch.Generator(),
+                            groups=groups)
+    assert torch.isnan(loss)
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())  # no step taken

@@ -143,16 +143,18 @@ def test_every_kept_folder_has_provenance_and_is_rendered() -> None:
 
 def test_the_index_lists_a_folder_of_older_settings_as_such(tmp_path: Path) -> None:
     repo = _copy_repo_texts(tmp_path)
-    folder = repo / "results" / "default-grid" / "dpsgd-eps1"
+    folder = repo / "results" / "default-eps1" / "dpsgd"
+    line = next(x for x in (repo / "results" / "README.md").read_text().splitlines() if "`default-eps1/dpsgd`" in x)
+    assert "| current |" in line  # the README's kept rows are today's settings
     cfg = json.loads((folder / "config.json").read_text())
     cfg["train"]["epochs"] += 1
     (folder / "config.json").write_text(json.dumps(cfg))
-    (repo / "results" / "default-grid" / "none" / "provenance.json").unlink()
+    (repo / "results" / "default-eps1" / "none" / "provenance.json").unlink()
     texts = render_all(repo, run_audit.resolve_command)
     index = texts[repo / "results" / "README.md"]
-    line = next(x for x in index.splitlines() if "`default-grid/dpsgd-eps1`" in x)
-    assert "older settings:" in line and "`train.epochs`" in line
-    line = next(x for x in index.splitlines() if "`default-grid/none`" in x)
+    line = next(x for x in index.splitlines() if "`default-eps1/dpsgd`" in x)
+    assert "older settings: 1 differ (`train.epochs`)" in line
+    line = next(x for x in index.splitlines() if "`default-eps1/none`" in x)
     assert "not comparable (its command was not recorded)" in line
     readme = texts[repo / "README.md"]
     marked = [x for x in readme.splitlines() if x.startswith("| `")and "†" in x]
