@@ -49,9 +49,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from attacks.bank import _train_one  # noqa: E402
 from attacks.gia.base import Observation, observe  # noqa: E402
 from attacks.gia.choice import release_kind  # noqa: E402
-from attacks.gia.evaluate import Reference, score_setting, summarize  # noqa: E402
+from attacks.gia.evaluate import score_setting, summarize  # noqa: E402
 from attacks.gia.registry import GIA_ATTACKS  # noqa: E402
-from attacks.gia.run import CHECKPOINTS, _weights, draw_windows  # noqa: E402
+from attacks.gia.run import CHECKPOINTS, _weights, draw_problems  # noqa: E402
 from attacks.stats import clopper_pearson  # noqa: E402
 from core.cache import Cache  # noqa: E402
 from core.seeds import derive, np_rng, torch_gen  # noqa: E402
@@ -128,16 +128,7 @@ def sweep_defense(cfg, name: str, args: argparse.Namespace, windows: WindowSet) 
     settings = dict(gia.attack_settings.get(attack, {}))
     sizes = {b: n for b, n in ((1, args.windows), (args.multi_batch, args.multi_windows)) if n}  # B -> windows
     rng = np_rng(seed, "gia_budget", "windows")  # not the defense's: every defense sees the same windows
-    picked = draw_windows(windows, train_idx, sum(sizes.values()) * len(args.checkpoints), rng)
-    draws, at = {}, 0
-    for ckpt in args.checkpoints:
-        for b, n in sizes.items():
-            draws[(ckpt, b)] = picked[at:at + n].reshape(n // b, b)  # (n,) -> (n_b, B)
-            at += n
-    pool = np.setdiff1d(np.arange(len(windows)), picked)
-    per_rec = int(np.bincount(windows.rec).max())
-    pool = np.sort(rng.choice(pool, size=min(gia.n_distractors + per_rec, len(pool)), replace=False))
-    ref = Reference.build(windows, picked, pool, gia.n_distractors)
+    draws, _, ref = draw_problems(windows, train_idx, sizes, args.checkpoints, gia.n_distractors, rng)
     obs, truth = {}, {}
     for ckpt in args.checkpoints:
         model, defense = _weights(target, recipe, ckpt)

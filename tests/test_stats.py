@@ -206,7 +206,8 @@ def test_two_level_rate_intervals_match_explicit_resamples() -> None:
         idx = np.repeat(np.arange(rec.size), c_rec[rec] * c_tgt[tgt])
         if y[idx].all() or not y[idx].any():
             continue
-        vals.append([auc(s[idx], y[idx]), balanced_accuracy_of(pred[idx], y[idx]), tpr_at_fpr(s[idx], y[idx], 0.1)["tpr"]])
+        vals.append([auc(s[idx], y[idx]), balanced_accuracy_of(pred[idx], y[idx]),
+                     tpr_at_fpr(s[idx], y[idx], 0.1)["tpr"]])
     lo, hi = np.quantile(np.array(vals), [0.025, 0.975], axis=0)
     got = [fast[k] for k in ("auc", "success", "tpr_at_0.1")]
     np.testing.assert_allclose([g[0] for g in got], lo, atol=1e-12)

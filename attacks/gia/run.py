@@ -22,6 +22,7 @@ import dataclasses
 import logging
 import time
 import types
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -190,6 +191,23 @@ def _run_jobs(jobs: list[tuple], workers: int, spec: DefenseSpec,
     return out
 
 
+def draw_problems(windows: WindowSet, train_idx: np.ndarray, sizes: dict[int, int], checkpoints: Sequence[str],
+                  n_distractors: int, rng: np.random.Generator
+                  ) -> tuple[dict[tuple[str, int], np.ndarray], np.ndarray, Reference]:
+    """The attacked windows, per (checkpoint, B) as (n_b, B) batches (`sizes`: B -> windows per
+    checkpoint), the distractor pool of windows not attacked, and the identification reference."""
+    picked = draw_windows(windows, train_idx, sum(sizes.values()) * len(checkpoints), rng)
+    draws, at = {}, 0
+    for ckpt in checkpoints:
+        for b, n in sizes.items():
+            draws[(ckpt, b)] = picked[at:at + n].reshape(n // b, b)  # (n,) -> (n_b, B)
+            at += n
+    pool_idx = np.setdiff1d(np.arange(len(windows)), picked)
+    per_rec = int(np.bincount(windows.rec).max())
+    pool_idx = np.sort(rng.choice(pool_idx, size=min(n_distractors + per_rec, len(pool_idx)), replace=False))
+    return draws, pool_idx, Reference.build(windows, picked, pool_idx, n_distractors)
+
+
 def run_gia(target: TrainedModel, recipe: Recipe, windows: WindowSet, train_idx: np.ndarray,
             cfg: GiaRunConfig, *, backend: Backend = LOCAL) -> GiaResult:
     rng = np_rng(recipe.seed, "gia", "windows")
@@ -199,17 +217,7 @@ def run_gia(target: TrainedModel, recipe: Recipe, windows: WindowSet, train_idx:
     sizes = {cfg.batch_size: cfg.n_windows}  # B -> windows attacked per checkpoint
     if cfg.multi_batch_size:
         sizes[cfg.multi_batch_size] = cfg.n_multi_windows
-    need = sum(sizes.values()) * len(cfg.checkpoints)
-    picked = draw_windows(windows, train_idx, need, rng)
-    draws, at = {}, 0
-    for ckpt in cfg.checkpoints:
-        for b, n in sizes.items():
-            draws[(ckpt, b)] = picked[at:at + n].reshape(n // b, b)  # (n,) -> (n_b, B)
-            at += n
-    pool_idx = np.setdiff1d(np.arange(len(windows)), picked)
-    per_rec = int(np.bincount(windows.rec).max())
-    pool_idx = np.sort(rng.choice(pool_idx, size=min(cfg.n_distractors + per_rec, len(pool_idx)), replace=False))
-    ref = Reference.build(windows, picked, pool_idx, cfg.n_distractors)
+    draws, pool_idx, ref = draw_problems(windows, train_idx, sizes, cfg.checkpoints, cfg.n_distractors, rng)
     chance = chance_rs(windows.inputs(np.sort(rng.choice(pool_idx, size=min(2000, len(pool_idx)), replace=False))),
                        n_pairs=1000, rng=rng, groups=windows.rec[pool_idx])
 
