@@ -104,9 +104,9 @@ def score_levels(attack: MiaAttack, signals: Signals, target: int, n_pseudo: int
     units = np.arange(signals.n_examples) if groups is None else groups
     levels = {"window": ((scores, labels, units), pseudo, "mean")}
     if groups is not None:
-        how = choose_aggregation(pseudo, groups)
+        how, pseudo_rec = _best_aggregation(pseudo, groups)
         g_s, g_y = _group(scores, labels, groups, how)
-        levels["recording"] = ((g_s, g_y, np.unique(groups)), [_group(s, y, groups, how) for s, y in pseudo], how)
+        levels["recording"] = ((g_s, g_y, np.unique(groups)), pseudo_rec, how)
     out = {}
     for level, ((s, y, u), shadow, how) in levels.items():
         sh_s = np.concatenate([p[0] for p in shadow])
@@ -120,12 +120,22 @@ def choose_aggregation(pseudo: Sequence[tuple[np.ndarray, np.ndarray]], groups: 
     """The recording aggregation (`AGGREGATIONS`) with the highest pooled recording-level AUC on the
     threshold pseudo-targets' (scores, labels): shadow models, never the scored target, so the choice
     reads no label it is scored on. Ties go to the earlier entry ("mean" first)."""
-    best, best_auc = AGGREGATIONS[0], -np.inf
+    return _best_aggregation(pseudo, groups)[0]
+
+
+def _best_aggregation(pseudo: Sequence[tuple[np.ndarray, np.ndarray]], groups: np.ndarray
+                      ) -> tuple[str, list[tuple[np.ndarray, np.ndarray]]]:
+    """`choose_aggregation`'s choice and the pseudo-targets' recording-level (scores, labels) under
+    it, which the threshold is then chosen on (computed once)."""
+    best: tuple[str, list[tuple[np.ndarray, np.ndarray]]] | None = None
+    best_auc = -np.inf
     for how in AGGREGATIONS:
         rec = [_group(s, y, groups, how) for s, y in pseudo]
         a = auc(np.concatenate([r[0] for r in rec]), np.concatenate([r[1] for r in rec]))
         if a > best_auc + 1e-12:
-            best, best_auc = how, a
+            best, best_auc = (how, rec), a
+    if best is None:  # no AUC defined on the pseudo-targets: the mean, as the tie rule gives
+        return AGGREGATIONS[0], [_group(s, y, groups, AGGREGATIONS[0]) for s, y in pseudo]
     return best
 
 
