@@ -85,6 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--write-notes", action="store_true",
                    help="regenerate every kept folder's NOTES.md under results/, results/README.md and the generated "
                         "blocks of README.md and docs/ from the kept folders (docs/results.md), then exit")
+    p.add_argument("--tune", choices=("public", "off"),
+                   help="tune each defense's declared hyperparameters on public recordings first (docs/defenses.md "
+                        "section 5), or run their defaults (default: the profile's tune.mode)")
     p.add_argument("--device", help="auto | cpu | cuda | cuda:N (default cpu); a missing GPU exits 2")
     p.add_argument("--backend", choices=sorted(BACKENDS),
                    help="where the bank's trainings and the jobs run: local processes (default) or Ray")
@@ -127,6 +130,8 @@ def load_config(args: argparse.Namespace) -> AuditConfig:
         run["plugins"] = [str(Path(f).expanduser().resolve()) for f in args.plugins]
     if args.device:
         run["device"] = args.device
+    if args.tune:
+        choices["tune"] = {"mode": args.tune}
     compute = {k: v for k, v in (("backend", args.backend), ("ray_address", args.ray_address)) if v}
     if compute:
         choices["compute"] = compute

@@ -23,6 +23,7 @@ TRA = "tra"  # trajectory recovery headline numbers
 TRA_DETAIL = "tra.detail"  # every trajectory-recovery scalar
 AUDIT_STEP = "audit.step"  # the step-level audit
 AUDIT_ONERUN = "audit.onerun"  # the one-run audit
+TUNING = "tuning"  # public-data tuning of the job's defense (pipeline/tune.py)
 
 
 def mia_component(attack: str, scope: str, level: str) -> str:
@@ -56,6 +57,7 @@ MIA_AUC = (MIA_BEST, "auc")
 MIA_AUC_LO = (MIA_BEST, "auc_lo")
 MIA_AUC_HI = (MIA_BEST, "auc_hi")
 PRIVACY_UNIT = (GUARANTEE, "privacy_unit")
+TUNED = (TUNING, "tuned")  # text: the chosen setting ("C=4, lr=0.01"), or "untuned"
 
 # -- plot arrays of one row (arrays.pt) ----------------------------------------------------------------
 ARRAY_ROC = "roc"  # {(attack, level): (fpr, tpr)}

@@ -44,7 +44,7 @@ import torch
 from core.config import Config, require
 from core.errors import ConfigError
 from defenses.accounting import require_accounting
-from defenses.base import Grads, TrainingPlan, gaussian_draws
+from defenses.base import CLIP_NORM, LEARNING_RATE, Grads, TrainingPlan, gaussian_draws
 from defenses.gaussian import (
     SAMPLERS,
     PoissonGaussianDefense,
@@ -92,6 +92,7 @@ class AdaClipConfig(Config):
 class AdaClip(PoissonGaussianDefense):
     name = "adaclip"
     config_cls = AdaClipConfig
+    tunables = (LEARNING_RATE, CLIP_NORM)
 
     def __init__(self, config: AdaClipConfig, plan: TrainingPlan) -> None:
         super().__init__(config, plan)

@@ -20,8 +20,8 @@ import dataclasses
 import torch
 
 from core.config import require
-from defenses.base import Grads
-from defenses.lowrank import LowRankConfig, LowRankDefense, uniform_weights
+from defenses.base import LEARNING_RATE, Grads
+from defenses.lowrank import RANK, LowRankConfig, LowRankDefense, uniform_weights
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -38,6 +38,7 @@ class DirectionalConfig(LowRankConfig):
 class Directional(LowRankDefense):
     name = "directional"
     config_cls = DirectionalConfig
+    tunables = (LEARNING_RATE, RANK)
 
     def thresholds(self, grads: Grads) -> list[float]:
         return [self.config.clip] * len(grads)

@@ -23,6 +23,7 @@ import dataclasses
 
 from core.config import Config, require
 from defenses.accounting import require_accounting
+from defenses.base import CLIP_NORM, LEARNING_RATE
 from defenses.gaussian import SAMPLERS, ClippedGaussianDefense
 
 
@@ -49,3 +50,4 @@ class DpSgd(ClippedGaussianDefense):
 
     name = "dpsgd"
     config_cls = DpSgdConfig
+    tunables = (LEARNING_RATE, CLIP_NORM)

@@ -32,7 +32,7 @@ import dataclasses
 
 from core.config import Config, require
 from defenses.accounting import require_accounting
-from defenses.base import UnitSampling
+from defenses.base import CLIP_NORM, LEARNING_RATE, UnitSampling
 from defenses.gaussian import ClippedGaussianDefense
 
 UNIT_KINDS = ("recording", "subject")
@@ -65,6 +65,7 @@ class DpSgdUser(ClippedGaussianDefense):
 
     name = "dpsgd-user"
     config_cls = DpSgdUserConfig
+    tunables = (LEARNING_RATE, CLIP_NORM)
 
     @staticmethod
     def sampler_of(cfg: Config) -> str:

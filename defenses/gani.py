@@ -34,8 +34,8 @@ import torch
 
 from core.config import require
 from core.errors import ConfigError
-from defenses.base import Grads, TrainingPlan
-from defenses.lowrank import LowRankConfig, LowRankDefense, normalized_weights
+from defenses.base import LEARNING_RATE, Grads, TrainingPlan, Tunable
+from defenses.lowrank import RANK, LowRankConfig, LowRankDefense, normalized_weights
 
 NORMS = ("tensor", "sequential", "global")
 WEIGHTS_FROM = ("raw", "clipped")
@@ -66,6 +66,8 @@ class GaniConfig(LowRankConfig):
 class Gani(LowRankDefense):
     name = "gani"
     config_cls = GaniConfig
+    # the threshold's EMA momentum sets how far clipping lags the gradient scale (eq. 2)
+    tunables = (LEARNING_RATE, RANK, Tunable(key="gamma", values=(0.5, 0.9, 0.99), label="gamma"))
 
     def __init__(self, config: GaniConfig, plan: TrainingPlan) -> None:
         super().__init__(config, plan)

@@ -31,7 +31,7 @@ import torch
 
 from core.config import Config, require
 from defenses.accounting import require_accounting
-from defenses.base import Grads, matrix_shape
+from defenses.base import CLIP_NORM, LEARNING_RATE, Grads, matrix_shape
 from defenses.gaussian import (
     SAMPLERS,
     ClippedGaussianDefense,
@@ -40,7 +40,7 @@ from defenses.gaussian import (
     per_sample_batch,
     per_sample_norms,
 )
-from defenses.lowrank import SVD_METHODS, truncated_svd
+from defenses.lowrank import RANK, SVD_METHODS, truncated_svd
 
 _DRAW_ELEMENTS = 1 << 22  # entries per chunk of stacked draws in release_samples (bounds memory)
 
@@ -74,6 +74,7 @@ class GaniDpConfig(Config):
 class GaniDp(ClippedGaussianDefense):
     name = "gani-dp"
     config_cls = GaniDpConfig
+    tunables = (LEARNING_RATE, CLIP_NORM, RANK)
     costly_draws = True  # one SVD of the canary tensor per draw
 
     def subspace_rank(self) -> int | None:

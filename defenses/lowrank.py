@@ -44,6 +44,7 @@ from defenses.base import (
     Grads,
     Guarantee,
     TrainingPlan,
+    Tunable,
     finite_step_claim,
     gaussian_draws,
     matrix_shape,
@@ -52,6 +53,7 @@ from defenses.base import (
 NOISE_SHAPES = ("full", "diagonal")
 XI_SCALES = ("std", "variance")
 SVD_METHODS = ("auto", "exact", "randomized")
+RANK = Tunable(key="rank", values=(4, 10, 20), label="k")  # the truncation rank, tuned by every low-rank defense
 
 
 def randomized_svd(

@@ -13,7 +13,7 @@ import torch
 
 from core.config import Config
 from core.schema import NO_GUARANTEE
-from defenses.base import Defense, Grads, Guarantee
+from defenses.base import LEARNING_RATE, Defense, Grads, Guarantee
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -24,6 +24,7 @@ class NoneConfig(Config):
 class NoDefense(Defense):
     name = "none"
     config_cls = NoneConfig
+    tunables = (LEARNING_RATE,)
     per_sample = False
     sampler = "shuffle"
     takes_eps = False

@@ -32,6 +32,7 @@ from core.config import Config, derived, require
 from core.device import device_kind, valid_spec
 from core.errors import ConfigError
 from defenses import DEFENSES, Catalog, DefenseSpec, load_plugins
+from pipeline.tune import TuneConfig, search_space
 from targets.data.sources import DataConfig
 from targets.data.splits import SplitConfig
 from targets.model import ModelConfig
@@ -106,6 +107,7 @@ class AuditConfig(Config):
     tra: TraConfig = dataclasses.field(default_factory=TraConfig)
     audit: AuditRunConfig = dataclasses.field(default_factory=AuditRunConfig)
     compute: BackendConfig = dataclasses.field(default_factory=BackendConfig)  # where jobs run, not what they compute
+    tune: TuneConfig = dataclasses.field(default_factory=TuneConfig)  # public-data tuning (pipeline/tune.py)
     defense_settings: dict = dataclasses.field(default_factory=dict)
 
     def validate(self) -> None:
@@ -113,6 +115,11 @@ class AuditConfig(Config):
         for name, settings in self.defense_settings.items():
             require(name in catalog, self, "defense_settings", name, f"unknown defense; known {sorted(catalog.names)}")
             catalog.spec(name, settings)  # raises ConfigError naming the bad key
+        for name in self.tune.space:
+            require(name in catalog, self.tune, "space", name, f"unknown defense; known {sorted(catalog.names)}")
+        if self.tune.mode != "off":  # a bad range is refused before anything trains
+            for name in self.run.defenses:
+                search_space(catalog.defense_cls(name), name, self.tune, self.train)
         if "mia" in self.run.attacks:  # refused now rather than after the bank has trained
             for name, need in self.mia.models_needed().items():
                 require(self.bank.n_models >= need, self.bank, "n_models", self.bank.n_models,

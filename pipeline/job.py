@@ -8,6 +8,7 @@ says so (`diverged_bank`; column `diverged` in docs/columns.md), cached like any
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from typing import Any
@@ -25,6 +26,7 @@ from core.seeds import np_rng
 from defenses import Defense
 from pipeline.config import ATTACK_FAMILIES, AuditConfig, job_key
 from pipeline.families import FAMILIES
+from pipeline.tune import Tuned, TuningProblem, draw_trials, public_split, search_space, tune, tuning_seed, with_setting
 from targets.data.sources import mean_speed
 from targets.data.splits import Splits, make_splits
 from targets.data.windows import WindowSet
@@ -50,16 +52,64 @@ def job_splits(cfg: AuditConfig, windows: WindowSet, seed: int) -> Splits:
 
 def run_job(cfg: AuditConfig, name: str, eps: float | None, seed: int, windows: WindowSet, *,
             cache: Cache, backend: Backend = LOCAL) -> tuple[list[Row], dict[str, Any]]:
-    """One row's rows and plot arrays, from the cache when this exact job has finished before."""
-    key = job_key(cfg, name, eps, seed)
+    """One row's rows and plot arrays, from the cache when this exact job has finished before.
+    With `tune.mode` public the defense is tuned on public recordings first (`tune_job`), and the
+    job runs with the chosen setting (part of its key)."""
+    tuned = tune_job(cfg, name, eps, seed, windows, cache=cache, backend=backend) if cfg.tune.mode == "public" else None
+    job_cfg = tuned_config(cfg, name, tuned)
+    key = job_key(job_cfg, name, eps, seed)
     done = cache.load_state("job", key)
     if done is not None:
         rows, arrays = [Row(**r) for r in done["rows"]], unpack(done["arrays"])
     else:
-        rows, arrays = run_defense(cfg, name, eps, seed, windows, cache=cache, backend=backend)
+        rows, arrays = run_defense(job_cfg, name, eps, seed, windows, cache=cache, backend=backend)
         cache.save_state("job", key, {"rows": [r.to_dict() for r in rows], "arrays": pack(arrays)})
-    flag = Measure(*schema.JOB_FROM_CACHE, float(done is not None))
-    return rows + [flag.row(defense=name, eps_target=eps, seed=seed)], arrays
+    extra = [Measure(*schema.JOB_FROM_CACHE, float(done is not None)), *tuning_measures(tuned)]
+    return rows + [m.row(defense=name, eps_target=eps, seed=seed) for m in extra], arrays
+
+
+def tune_job(cfg: AuditConfig, name: str, eps: float | None, seed: int, windows: WindowSet, *,
+             cache: Cache, backend: Backend = LOCAL) -> Tuned:
+    """The public-data search of one job's defense (pipeline/tune.py), cached with the job's identity."""
+    key = job_key(cfg, name, eps, seed)
+    done = cache.load_state("tune", key)
+    if done is not None:
+        return Tuned.from_dict(done)
+    cls = cfg.run.catalog.defense_cls(name)
+    space = search_space(cls, name, cfg.tune, cfg.train)
+    rng = tuning_seed(seed, name, eps)
+    tune_train, tune_val = public_split(job_splits(cfg, windows, seed), cfg.tune.val_frac, rng)
+    problem = TuningProblem(model_cfg=cfg.model, train_cfg=cfg.train, spec=cfg.defense_spec(name), eps=eps,
+                            delta=cfg.run.delta, seed=seed, device=cfg.run.device, tune_train=tune_train,
+                            tune_val=tune_val, settings=tuple(draw_trials(space, cfg.tune.trials, rng)))
+    label = f"{name} eps={eps} seed {seed}" if eps is not None else f"{name} seed {seed}"
+    status.info("[%s] tuning: %d trials on %d public recordings", label, len(problem.settings), len(tune_train))
+    tuned = tune(problem, windows, space=space, cache=cache, backend=backend, workers=cfg.bank.workers)
+    status.info("[%s] tuned in %.0f s: %s", label, tuned.wall_s, tuned.label())
+    cache.save_state("tune", key, tuned.to_dict())
+    return tuned
+
+
+def tuned_config(cfg: AuditConfig, name: str, tuned: Tuned | None) -> AuditConfig:
+    """The run's config with the chosen setting of `name` in its defense settings and training config."""
+    if tuned is None or not tuned.setting:
+        return cfg
+    spec, train = with_setting(cfg.defense_spec(name), cfg.train, tuned.setting, cfg.run.catalog.defense_cls(name))
+    return dataclasses.replace(cfg, train=train, defense_settings={**cfg.defense_settings, name: spec.settings})
+
+
+def tuning_measures(tuned: Tuned | None) -> list[Measure]:
+    """The search's outcome in the row: the chosen setting's text, its validation ATE, the trials."""
+    if tuned is None:
+        return []
+    finite = [t.ate for t in tuned.trials if np.isfinite(t.ate)]
+    return [Measure(*schema.TUNED, tuned.label()),
+            Measure(schema.TUNING, "trials", float(len(tuned.trials))),
+            Measure(schema.TUNING, "failed_trials", float(sum(1 for t in tuned.trials if t.failed))),
+            Measure(schema.TUNING, "val_ate", float(min(finite)) if finite else float("nan"), "m"),
+            Measure(schema.TUNING, "n_public_train", float(tuned.n_train)),
+            Measure(schema.TUNING, "n_public_val", float(tuned.n_val)),
+            Measure(schema.RUN, schema.phase_metric("tune"), tuned.wall_s, "s")]
 
 
 def bank_utility(models: list, windows: WindowSet, test: np.ndarray, target: dict[str, float]) -> list[Measure]:

@@ -1,0 +1,238 @@
+"""Public-data tuning: every defense's declared hyperparameters searched the same way, on recordings
+the target never trains on (docs/defenses.md section 6).
+
+A defense declares what may be tuned (`Defense.tunables`: config fields, and `train.lr`) with a grid
+of values each; `tune.space` may replace a grid per run. Every defense gets the same search: the
+whole grid when it has at most `tune.trials` points, else `tune.trials` points drawn from it without
+replacement by a generator of the run seed and the job. Each trial trains one model under the defense
+at the job's eps, with the candidate values, on *public* recordings only and scores it by its ATE on
+other public recordings; the lowest ATE wins (the first in grid order on a tie), and a trial whose
+training diverges is a failed trial.
+
+What is public: the pool recordings that the target (model 0 of the job's splits) does not train on,
+split per run seed into tuning-train (most) and tuning-validation (`tune.val_frac`, at least one
+recording). The attacker holds the pool too (docs/methods.md); the target's members and the held-out
+test recordings (the ATE column's ground truth) are never read, so tuning spends no privacy of the
+target's training data and makes no choice on the scored recordings. Shadow models' members may be
+among the public recordings: a shadow's data are the attacker's own.
+
+Trials share one training seed (common random numbers: the same initial weights, batches and noise
+draws), so two candidates differ by their values, not by their luck. A trial's model is cached by
+content like any other (targets/train.py), and the job's tuning result is cached with the job.
+"""
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import logging
+import math
+import tempfile
+import time
+from typing import Any
+
+import numpy as np
+
+from core.backends import LOCAL, Backend
+from core.cache import Cache
+from core.config import Config, require
+from core.errors import ConfigError, InputError, TrainingDiverged
+from core.seeds import derive, np_rng
+from defenses import DefenseSpec
+from defenses.base import Defense, Tunable
+from targets.data.sources import mean_speed
+from targets.data.splits import Splits
+from targets.data.windows import WindowSet
+from targets.evaluate import evaluate_utility
+from targets.model import ModelConfig
+from targets.train import TrainConfig, train_model
+
+log = logging.getLogger(__name__)
+TUNE_MODES = ("public", "off")
+Setting = dict[str, Any]  # tunable key -> value of one trial
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TuneConfig(Config):
+    """mode: "public" (tune each job's defense on public recordings first) or "off" (declared defaults).
+    trials: the trial budget every defense gets; val_frac: share of the public recordings that score
+    the trials; space: {defense: {tunable key: [values]}}, replacing the declared grid of those keys."""
+
+    mode: str = "off"
+    trials: int = 8
+    val_frac: float = 0.25
+    space: dict = dataclasses.field(default_factory=dict)
+
+    def validate(self) -> None:
+        require(self.mode in TUNE_MODES, self, "mode", self.mode, f"one of {TUNE_MODES}")
+        require(self.trials >= 1, self, "trials", self.trials, "must be >= 1")
+        require(0 < self.val_frac < 1, self, "val_frac", self.val_frac, "must be in (0, 1)")
+        for name, keys in self.space.items():
+            require(isinstance(keys, dict), self, "space", {name: keys}, "map a defense to {key: [values]}")
+            for key, values in keys.items():
+                require(isinstance(values, list), self, f"space.{name}.{key}", values, "give a list of values")
+
+
+def search_space(defense_cls: type[Defense], name: str, cfg: TuneConfig, train: TrainConfig) -> tuple[Tunable, ...]:
+    """The declared tunables of a defense with `cfg.space[name]` replacing their grids, every value
+    checked against the domain of the config it sets; ConfigError naming the key otherwise. A key the
+    defense does not declare may be tuned too, if it is a field of its config (or train.lr)."""
+    declared = {t.key: t for t in defense_cls.tunables}
+    fields = {f.name for f in dataclasses.fields(defense_cls.config_cls)}
+    out = dict(declared)
+    for key, values in cfg.space.get(name, {}).items():
+        where = f"tune.space.{name}.{key}"
+        if key not in declared and key not in fields and not key.startswith("train."):
+            raise ConfigError(f"{where}: {name!r} has no such setting; its config has {sorted(fields)}")
+        if not values:
+            raise ConfigError(f"{where}: the range is empty; give at least one value")
+        label = declared[key].label if key in declared else ""
+        try:
+            out[key] = Tunable(key=key, values=tuple(values), label=label)
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: {exc}") from exc
+    for key, tunable in out.items():
+        for value in tunable.values:
+            try:
+                if key.startswith("train."):
+                    dataclasses.replace(train, **{key[len("train."):]: value})
+                else:
+                    defense_cls.config_cls.from_dict({key: value})
+            except (ConfigError, TypeError) as exc:
+                raise ConfigError(f"tune.space.{name}.{key}: {value!r} is outside its domain ({exc})") from exc
+    return tuple(out.values())
+
+
+def draw_trials(space: tuple[Tunable, ...], trials: int, rng: np.random.Generator) -> list[Setting]:
+    """The settings the search tries: the whole grid (in grid order) when it has at most `trials`
+    points, else `trials` of them drawn without replacement, kept in grid order."""
+    grid = [dict(zip([t.key for t in space], combo, strict=True))
+            for combo in itertools.product(*[t.values for t in space])]
+    if len(grid) <= trials:
+        return grid
+    return [grid[i] for i in np.sort(rng.choice(len(grid), size=trials, replace=False))]
+
+
+def public_split(splits: Splits, val_frac: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(tuning-train, tuning-validation) recording indices: the pool recordings the target does not
+    train on, split at random; InputError when there are fewer than two."""
+    public = np.setdiff1d(splits.pool, splits.members(0))
+    if len(public) < 2:
+        raise InputError(f"tuning needs at least 2 public recordings (pool recordings the target does not "
+                         f"train on), this split has {len(public)}; use --tune off or more recordings")
+    order = rng.permutation(public)
+    n_val = min(len(public) - 1, max(1, int(round(val_frac * len(public)))))
+    return np.sort(order[n_val:]), np.sort(order[:n_val])
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Trial:
+    setting: Setting
+    ate: float  # tuning-validation ATE in m; inf when the training diverged
+    failed: str = ""  # where it diverged
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Tuned:
+    """The search's outcome: the chosen setting ({} when the defense declares nothing: untuned)."""
+
+    setting: Setting
+    space: tuple[Tunable, ...]
+    trials: tuple[Trial, ...]
+    n_train: int  # tuning-train recordings
+    n_val: int  # tuning-validation recordings
+    wall_s: float
+
+    @property
+    def tuned(self) -> bool:
+        return bool(self.space)
+
+    def label(self) -> str:
+        """The table's text: "C=4, lr=0.01", "untuned", or "failed" when every trial diverged."""
+        if not self.tuned:
+            return "untuned"
+        if not self.setting:
+            return "failed: every trial diverged"
+        short = {t.key: t.short for t in self.space}
+        return ", ".join(f"{short[k]}={v:g}" if isinstance(v, float) else f"{short[k]}={v}"
+                         for k, v in self.setting.items())
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"setting": self.setting, "space": [t.to_dict() for t in self.space],
+                "trials": [dataclasses.asdict(t) for t in self.trials], "n_train": self.n_train,
+                "n_val": self.n_val, "wall_s": self.wall_s}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Tuned:
+        return cls(setting=d["setting"], space=tuple(Tunable.from_dict(t) for t in d["space"]),
+                   trials=tuple(Trial(**t) for t in d["trials"]), n_train=d["n_train"], n_val=d["n_val"],
+                   wall_s=d["wall_s"])
+
+
+def with_setting(spec: DefenseSpec, train: TrainConfig, setting: Setting,
+                 defense_cls: type[Defense]) -> tuple[DefenseSpec, TrainConfig]:
+    """The defense spec and training config of one setting (its train.* keys go to the training config)."""
+    train_keys = {k[len("train."):]: v for k, v in setting.items() if k.startswith("train.")}
+    settings = {**spec.settings, **{k: v for k, v in setting.items() if not k.startswith("train.")}}
+    config = defense_cls.config_cls.from_dict(settings)
+    spec = dataclasses.replace(spec, settings_json=json.dumps(config.to_dict(), sort_keys=True))
+    return spec, dataclasses.replace(train, **train_keys)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TuningProblem:
+    """Everything a trial's worker needs (picklable)."""
+
+    model_cfg: ModelConfig
+    train_cfg: TrainConfig
+    spec: DefenseSpec
+    eps: float | None
+    delta: float
+    seed: int
+    device: str
+    tune_train: np.ndarray  # recording indices
+    tune_val: np.ndarray  # recording indices
+    settings: tuple[Setting, ...]
+
+
+def _trial_task(context: tuple, i: int) -> tuple[float, str]:
+    """A backend task: train trial i on tuning-train and score it on tuning-validation."""
+    problem, windows, root = context
+    spec, train = with_setting(problem.spec, problem.train_cfg, problem.settings[i], problem.spec.defense_cls())
+    train_idx = windows.windows_of(problem.tune_train)
+    try:
+        trained = train_model(model_cfg=problem.model_cfg, train_cfg=train, windows=windows, train_idx=train_idx,
+                              val_idx=windows.windows_of(problem.tune_val), defense_factory=spec.build,
+                              eps=problem.eps, delta=problem.delta, seed=derive(problem.seed, "tune"),
+                              cache=Cache(root), label=f"tuning trial {i}", device=problem.device)
+    except TrainingDiverged as exc:
+        return math.inf, exc.where
+    assert trained is not None
+    ate = evaluate_utility(trained.model, windows, problem.tune_val,
+                           train_speed=mean_speed(windows.target[train_idx]))["model"]["ate"]
+    return (float(ate), "") if math.isfinite(ate) else (math.inf, "non-finite validation ATE")
+
+
+def tune(problem: TuningProblem, windows: WindowSet, *, space: tuple[Tunable, ...], cache: Cache,
+         backend: Backend = LOCAL, workers: int = 1) -> Tuned:
+    """Run the problem's trials (backend tasks, one thread each) and pick the lowest validation ATE."""
+    start = time.perf_counter()
+    if not space:
+        return Tuned(setting={}, space=(), trials=(), n_train=len(problem.tune_train), n_val=len(problem.tune_val),
+                     wall_s=0.0)
+    with tempfile.TemporaryDirectory(prefix="tune-") as tmp:
+        root = str(cache.root) if cache.root is not None else tmp
+        scores = backend.map(_trial_task, (problem, windows, root), list(range(len(problem.settings))),
+                             workers=workers, desc=f"tuning [{problem.spec.name}]")
+    trials = tuple(Trial(setting=s, ate=a, failed=f) for s, (a, f) in zip(problem.settings, scores, strict=True))
+    finite = [t for t in trials if math.isfinite(t.ate)]
+    best = min(finite, key=lambda t: t.ate).setting if finite else {}  # min keeps the first of equals
+    log.info("tuning %s eps=%s: %s", problem.spec.name, problem.eps,
+             "; ".join(f"{t.setting} -> {t.ate:.3f}" for t in trials))
+    return Tuned(setting=best, space=space, trials=trials, n_train=len(problem.tune_train),
+                 n_val=len(problem.tune_val), wall_s=time.perf_counter() - start)
+
+
+def tuning_seed(seed: int, name: str, eps: float | None) -> np.random.Generator:
+    """The generator of one job's search and public split."""
+    return np_rng(seed, "tune", name, eps)

@@ -1,0 +1,173 @@
+"""pipeline/tune.py: public-data tuning. The search is the declared grid (or a seeded sample of it,
+the same budget for every defense); it reads no recording the target trains on and no test
+recording; a trial that diverges is a failed trial; a defense that declares nothing runs untuned;
+a bad range is refused before anything runs, naming the key."""
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import pipeline.tune as tune_mod
+import run_audit
+from core.cache import Cache
+from defenses import DEFENSES
+from defenses.base import Tunable
+from defenses.none import NoDefense
+from pipeline.config import AuditConfig
+from pipeline.job import job_splits, tune_job, tuned_config
+from pipeline.run import build_config
+from pipeline.tune import TuneConfig, draw_trials, public_split, search_space
+from targets.data.sources import load_recordings
+from targets.data.windows import WindowSet, build_windows
+from targets.train import TrainConfig
+
+pytestmark = pytest.mark.usefixtures("builtin_registry")  # tests/conftest.py
+
+
+def smoke_config(**tune: object) -> AuditConfig:
+    """The smoke profile, one epoch, tuning on with a budget of 2 trials unless `tune` says otherwise."""
+    return build_config("smoke", {"tune": {"mode": "public", "trials": 2, **tune}, "train": {"epochs": 1}}, [])
+
+
+def smoke_windows(cfg: AuditConfig) -> WindowSet:
+    return build_windows(load_recordings(cfg.data, seed=cfg.run.seed), stride=cfg.data.stride)
+
+
+@pytest.mark.parametrize("name", sorted(DEFENSES))
+def test_every_declared_range_is_in_its_domain_and_searchable(name: str) -> None:
+    """Each built-in's declared grid passes its own domain check, and the search over it is the grid
+    (or a sample of it) with every key set."""
+    cls = DEFENSES[name]
+    space = search_space(cls, name, TuneConfig(mode="public"), TrainConfig())
+    assert [t.key for t in space] == [t.key for t in cls.tunables] and "train.lr" in [t.key for t in space]
+    trials = draw_trials(space, 8, np.random.default_rng(0))
+    assert 1 <= len(trials) <= 8 and all(set(t) == {x.key for x in space} for t in trials)
+
+
+def test_the_search_is_the_grid_or_a_seeded_sample_of_it_in_grid_order() -> None:
+    space = (Tunable(key="train.lr", values=(0.1, 0.2, 0.3)), Tunable(key="max_grad_norm", values=(1.0, 2.0)))
+    grid = [{"train.lr": a, "max_grad_norm": b} for a, b in itertools.product((0.1, 0.2, 0.3), (1.0, 2.0))]
+    assert draw_trials(space, 6, np.random.default_rng(0)) == grid
+    assert draw_trials(space, 10, np.random.default_rng(0)) == grid
+    sample = draw_trials(space, 4, np.random.default_rng(3))
+    assert len(sample) == 4 and all(s in grid for s in sample)
+    assert [grid.index(s) for s in sample] == sorted({grid.index(s) for s in sample})  # distinct, in order
+    assert sample == draw_trials(space, 4, np.random.default_rng(3))
+    draws = {tuple(grid.index(s) for s in draw_trials(space, 4, np.random.default_rng(k))) for k in range(20)}
+    assert len(draws) > 3  # the seed matters
+
+
+@pytest.mark.parametrize(("space", "says"), [
+    ({"dpsgd": {"max_grad_norm": []}}, "tune.space.dpsgd.max_grad_norm: the range is empty"),
+    ({"dpsgd": {"max_grad_norm": [4.0, -1.0]}}, "tune.space.dpsgd.max_grad_norm: -1.0 is outside its domain"),
+    ({"dpsgd": {"train.lr": [0.0]}}, "tune.space.dpsgd.train.lr: 0.0 is outside its domain"),
+    ({"dpsgd": {"rank": [4]}}, "tune.space.dpsgd.rank: 'dpsgd' has no such setting"),
+    ({"dpsgd": {"train.epochs": [2]}}, "tune.space.dpsgd.train.epochs"),
+    ({"nosuch": {"lr": [1]}}, "unknown defense"),
+])
+def test_a_bad_range_exits_2_naming_the_key(tmp_path: Path, capsys, space: dict, says: str) -> None:
+    import json
+    code = run_audit.main(["--profile", "smoke", "--defense", "dpsgd", "--eps", "1", "--tune", "public", "--quiet",
+                           "--out", str(tmp_path / "run"), "--set", f"tune.space={json.dumps(space)}"])
+    assert code == 2 and says in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+def test_the_public_split_is_the_pool_without_the_targets_members() -> None:
+    cfg = smoke_config()
+    splits = job_splits(cfg, smoke_windows(cfg), 0)
+    train, val = public_split(splits, 0.25, np.random.default_rng(0))
+    public = np.setdiff1d(splits.pool, splits.members(0))
+    assert len(val) >= 1 and len(train) >= 1
+    assert sorted(np.concatenate([train, val]).tolist()) == sorted(public.tolist())
+    assert not set(train) & set(val)
+    assert not set(public) & (set(splits.members(0)) | set(splits.test) | set(splits.val))
+
+
+@pytest.mark.usefixtures("one_thread")  # with one worker, the trials run in this process, where the spy is
+def test_tuning_reads_no_member_and_no_test_recording(tmp_path: Path) -> None:
+    """The target's member recordings and the test recordings are poisoned (NaN IMU); tuning gives the
+    same trials and choice as on the clean data, so it read none of them. Every window a trial trains
+    or validates on is public."""
+    cfg = dataclasses.replace(smoke_config(trials=2), bank=dataclasses.replace(smoke_config().bank, workers=1))
+    windows = smoke_windows(cfg)
+    splits = job_splits(cfg, windows, 0)
+    private = np.union1d(splits.members(0), splits.test)
+    flat, target = windows.flat.copy(), windows.target.copy()
+    ends = np.append(windows.offset[1:], len(flat))
+    for r in private:
+        flat[windows.offset[r]:ends[r]] = np.nan
+    target[windows.windows_of(private)] = np.nan
+    poisoned = dataclasses.replace(windows, flat=flat, target=target)
+    seen: list[np.ndarray] = []
+    real_train = tune_mod.train_model
+
+    def spy(**kw):
+        seen.extend([kw["train_idx"], kw["val_idx"]])
+        return real_train(**kw)
+
+    tune_mod.train_model = spy
+    try:
+        clean = tune_job(cfg, "dpsgd", 1.0, 0, windows, cache=Cache(tmp_path / "a"))
+        dirty = tune_job(cfg, "dpsgd", 1.0, 0, poisoned, cache=Cache(tmp_path / "b"))
+    finally:
+        tune_mod.train_model = real_train
+    assert [t.ate for t in clean.trials] == [t.ate for t in dirty.trials]
+    assert all(math.isfinite(t.ate) for t in dirty.trials) and clean.setting == dirty.setting != {}
+    read = np.unique(np.concatenate(seen))
+    assert not set(read) & set(windows.windows_of(private)) and len(read) > 0
+
+
+def test_the_chosen_setting_is_the_lowest_validation_ate_and_runs_the_job(tmp_path: Path) -> None:
+    cfg = smoke_config(trials=4, space={"dpsgd": {"max_grad_norm": [0.01, 100.0], "train.lr": [0.003, 0.03]}})
+    tuned = tune_job(cfg, "dpsgd", 1.0, 0, smoke_windows(cfg), cache=Cache(tmp_path))
+    assert len(tuned.trials) == 4 and tuned.setting == min(tuned.trials, key=lambda t: t.ate).setting
+    job = tuned_config(cfg, "dpsgd", tuned)
+    assert job.train.lr == tuned.setting["train.lr"]
+    assert job.defense_config("dpsgd").max_grad_norm == tuned.setting["max_grad_norm"]
+    assert tuned.label() == f"lr={tuned.setting['train.lr']:g}, C={tuned.setting['max_grad_norm']:g}"
+    again = tune_job(cfg, "dpsgd", 1.0, 0, smoke_windows(cfg), cache=Cache(tmp_path))  # cached by content
+    assert again == tuned
+
+
+def test_a_diverging_trial_is_a_failed_trial_not_a_crash(tmp_path: Path) -> None:
+    cfg = smoke_config(trials=2, space={"none": {"train.lr": [1e-3, 1e9]}})
+    tuned = tune_job(cfg, "none", None, 0, smoke_windows(cfg), cache=Cache(tmp_path))
+    failed = [t for t in tuned.trials if t.failed]
+    assert len(failed) == 1 and failed[0].setting == {"train.lr": 1e9} and math.isinf(failed[0].ate)
+    assert failed[0].failed.startswith("tuning trial 1 at epoch")
+    assert tuned.setting == {"train.lr": 1e-3}
+
+
+def test_a_defense_that_declares_nothing_runs_untuned(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setattr(NoDefense, "tunables", ())
+    cfg = smoke_config()
+    tuned = tune_job(cfg, "none", None, 0, smoke_windows(cfg), cache=Cache(tmp_path))
+    assert tuned.label() == "untuned" and tuned.trials == () and tuned_config(cfg, "none", tuned) is cfg
+
+
+@pytest.mark.slow
+def test_a_tuned_run_reports_its_choice_and_trains_with_it(tmp_path: Path) -> None:
+    """End to end on smoke: the row's `tuned` column names the chosen setting, the tuning rows are in
+    results.jsonl, and the bank trained with the chosen clipping norm (its clip ratios are those of C)."""
+    import json
+
+    from helpers import smoke, table
+    code, out = smoke(tmp_path, "--defense", "dpsgd", "--eps", "1", "--tune", "public", "--shadows", "2",
+                      "--attacks", "mia", "--set", 'mia.attacks=["loss"]', "--set", "tune.trials=2",
+                      "--set", 'tune.space={"dpsgd": {"max_grad_norm": [0.5, 64.0], "train.lr": [0.01]}}')
+    assert code == 0
+    row = table(out)[0]
+    rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
+    tuned = next(r["value"] for r in rows if r["component"] == "tuning" and r["metric"] == "tuned")
+    assert row["tuned"] == tuned and tuned in ("lr=0.01, C=0.5", "lr=0.01, C=64")
+    assert row["tune_trials"] == "2" or float(row["tune_trials"]) == 2
+    c = 0.5 if tuned.endswith("C=0.5") else 64.0
+    ratio = float(row["clip_ratio"])  # median norm / C: a 128-fold change of C moves it by far more than 10x
+    other = 64.0 if c == 0.5 else 0.5
+    assert ratio * c / other != pytest.approx(ratio, rel=0.5)
