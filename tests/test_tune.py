@@ -154,20 +154,22 @@ def test_a_defense_that_declares_nothing_runs_untuned(tmp_path: Path, monkeypatc
 @pytest.mark.slow
 def test_a_tuned_run_reports_its_choice_and_trains_with_it(tmp_path: Path) -> None:
     """End to end on smoke: the row's `tuned` column names the chosen setting, the tuning rows are in
-    results.jsonl, and the bank trained with the chosen clipping norm (its clip ratios are those of C)."""
+    results.jsonl, and the row's numbers are those of an untuned run at the chosen setting."""
     import json
 
     from helpers import smoke, table
-    code, out = smoke(tmp_path, "--defense", "dpsgd", "--eps", "1", "--tune", "public", "--shadows", "2",
-                      "--attacks", "mia", "--set", 'mia.attacks=["loss"]', "--set", "tune.trials=2",
+    light = ("--defense", "dpsgd", "--eps", "1", "--shadows", "2", "--attacks", "mia", "--set", 'mia.attacks=["loss"]')
+    code, out = smoke(tmp_path / "tuned", *light, "--tune", "public", "--set", "tune.trials=2",
                       "--set", 'tune.space={"dpsgd": {"max_grad_norm": [0.5, 64.0], "train.lr": [0.01]}}')
     assert code == 0
     row = table(out)[0]
     rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
     tuned = next(r["value"] for r in rows if r["component"] == "tuning" and r["metric"] == "tuned")
-    assert row["tuned"] == tuned and tuned in ("lr=0.01, C=0.5", "lr=0.01, C=64")
-    assert row["tune_trials"] == "2" or float(row["tune_trials"]) == 2
-    c = 0.5 if tuned.endswith("C=0.5") else 64.0
-    ratio = float(row["clip_ratio"])  # median norm / C: a 128-fold change of C moves it by far more than 10x
-    other = 64.0 if c == 0.5 else 0.5
-    assert ratio * c / other != pytest.approx(ratio, rel=0.5)
+    assert row["tuned"] == tuned and tuned in ("lr=0.01, C=0.5", "lr=0.01, C=64") and float(row["tune_trials"]) == 2
+    c = tuned.rsplit("C=", 1)[1]
+    code, plain = smoke(tmp_path / "plain", *light, "--tune", "off",
+                        "--set", f"defense_settings.dpsgd.max_grad_norm={c}", "--set", "train.lr=0.01")
+    assert code == 0
+    same = table(plain)[0]
+    for col in ("ate", "ate_sd", "mia_auc", "clip_ratio", "eps_lb_step"):
+        assert row[col] == same[col], col
