@@ -1,4 +1,5 @@
-"""The plots of a grid over eps: ATE and the headline MIA AUC versus eps, and claimed versus audited eps.
+"""The plots of a grid over eps: ATE and the headline MIA AUC versus eps, claimed versus audited eps,
+and the privacy-utility frontier (`frontier_plot`; its reading rules are reports/frontier.py's).
 
 Window-level defenses are drawn solid, recording- or subject-level ones dashed; the defenses sit side
 by side at each eps, one colour each in both plots; an x at the top marks a (defense, eps) whose
@@ -29,6 +30,7 @@ from core.schema import (
     STEP_CLAIM,
 )
 from reports.figures import key_label, plt, save
+from reports.frontier import Cell, bar, num
 
 
 def _values(rows: list[Row], source: tuple[str, str]) -> dict[tuple[str, Any], float]:
@@ -193,3 +195,58 @@ def eps_plots(rows: list[Row], out_dir: Path) -> None:
         ax.set(xlabel="claimed eps", ylabel="audited lower bound", title="claimed versus audited eps")
         ax.legend(fontsize=8)
         save(fig, out_dir / "audit_eps.png")
+
+
+def frontier_series(table: list[dict[str, Cell]]) -> dict[str, list[dict[str, Any]]]:
+    """defense -> its rows with an eps and an ATE, in eps order."""
+    out: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for row in table:
+        if row.get("eps_target") is not None and num(row.get("ate")) is not None:
+            out[str(row["defense"])].append(row)
+    return {d: sorted(rows, key=lambda r: float(r["eps_target"])) for d, rows in sorted(out.items())}
+
+
+def frontier_plot(table: list[dict[str, Cell]], path: Path) -> bool:
+    """frontier.png: ATE against the claimed eps (left, log axis) and against the step audit's lower
+    bound (right; hollow marks the per-step claim, a triangle a bound at its ceiling, the dotted line
+    the ceiling). False (nothing written) when no row with an eps has an ATE."""
+    series = frontier_series(table)
+    if not series:
+        return False
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
+    for i, (d, rows) in enumerate(series.items()):
+        colour = f"C{i}"
+        claimed = [num(r.get("eps_claimed")) or float(r["eps_target"]) for r in rows]
+        ate = [float(r["ate"]) for r in rows]
+        bars = [bar(r) or 0.0 for r in rows]
+        left.errorbar(claimed, ate, yerr=bars, capsize=3, marker="o", color=colour, label=d)
+        for r, y, b in zip(rows, ate, bars, strict=True):
+            lb, top, claim = (num(r.get(c)) for c in ("eps_lb_step", "eps_lb_step_max", "eps_step_claimed"))
+            if lb is None:
+                continue
+            at_ceiling = top is not None and lb >= top - 1e-9
+            right.errorbar([lb], [y], yerr=[b], capsize=3, marker=">" if at_ceiling else "o", color=colour,
+                           ls="none", label=d if r is rows[0] else None)
+            if claim is not None:
+                right.plot([claim, lb], [y, y], color=colour, lw=0.8)
+                right.plot([claim], [y], marker="o", mfc="none", color=colour, ls="none")
+    ceilings = sorted({c for c in (num(r.get("eps_lb_step_max")) for r in table) if c is not None})
+    for j, c in enumerate(ceilings):
+        right.axvline(c, color="grey", ls=":", lw=0.8, label="the step audit's ceiling" if j == 0 else None)
+    for ax in (left, right):
+        for row in table:
+            if row.get("eps_target") is None and num(row.get("ate")) is not None:
+                ax.axhline(float(row["ate"]), color="k", ls=":", label=f"{row['defense']} (no privacy)")
+        naive = [num(r.get("ate_naive")) for r in table if num(r.get("ate_naive")) is not None]
+        if naive:
+            ax.axhline(sum(naive) / len(naive), color="grey", ls="-.", label="constant-speed baseline")
+    left.set(xscale="log", yscale="log", xlabel="claimed eps (whole run)", ylabel="ATE, bank mean (m)",
+             title="utility at the claimed eps")
+    _eps_ticks(left, series_eps=[float(r["eps_target"]) for rows in series.values() for r in rows])
+    for set_formatter in (left.yaxis.set_major_formatter, left.yaxis.set_minor_formatter):
+        set_formatter(LogFormatter())
+    right.set(xlabel="audited per-step eps: step audit's lower bound (hollow: the per-step claim)",
+              title="utility at the audited eps")
+    right.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+    save(fig, path)
+    return True

@@ -16,8 +16,9 @@ import seaborn as sns
 from core.io import atomic_write
 from core.results import Row
 from core.schema import ARRAY_GIA, ARRAY_ROC, ARRAY_TRA, ARRAY_TRAJECTORY
-from reports.eps_plots import eps_plots
+from reports.eps_plots import eps_plots, frontier_plot
 from reports.figures import key_label, plt, save
+from reports.table import build_table
 
 CHANNELS = ("gyro x", "gyro y", "gyro z", "acc x", "acc y", "acc z")
 
@@ -102,4 +103,5 @@ def write_plots(rows: list[Row], arrays: dict[tuple[str, Any], dict[str, Any]], 
         if arr.get(ARRAY_TRA):
             segment_plot(key_label(key), arr[ARRAY_TRA], out_dir / f"tra-{stem}.png")
     eps_plots(rows, out_dir)
+    frontier_plot(build_table(rows), out_dir / "frontier.png")
     return sorted(set(out_dir.glob("*.png")) - before)

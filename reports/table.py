@@ -17,6 +17,7 @@ from core.io import atomic_write_text
 from core.results import Row
 from core.schema import DIVERGED
 from reports.columns import views
+from reports.frontier import frontier_sentences
 from reports.paper import PAPER_EPS, PAPER_LABELS, PAPER_ROWS
 
 Cell = float | str | None
@@ -155,11 +156,21 @@ def write_tables(rows: list[Row], out_dir: str | Path) -> str:
     """Write table.csv, table.tex, table.md atomically; returns the Markdown."""
     out_dir = Path(out_dir)
     table = build_table(rows)
-    md = to_markdown(table)
+    md = to_markdown(table) + frontier_block(table)
     atomic_write_text(out_dir / "table.csv", to_csv(table))
     atomic_write_text(out_dir / "table.tex", to_latex(table))
     atomic_write_text(out_dir / "table.md", md)
     return md
+
+
+def frontier_block(table: list[dict[str, Cell]]) -> str:
+    """table.md's closing section: per eps, the best ATE among the claims no audit refutes
+    (reports/frontier.py); empty when no row has an eps."""
+    lines = frontier_sentences(table)
+    if not lines:
+        return ""
+    return "\nPrivacy-utility frontier (bank ATE; error bars: the sd over seeds, else over the bank's models):\n\n" + \
+        "".join(f"- {line}\n" for line in lines)
 
 
 def _context(row: dict[str, Cell], col: str) -> str:

@@ -14,7 +14,16 @@ from core.errors import InputError
 from core.results import Row, read_rows
 from reports.check import PROVEN, check, make_baseline, read_baseline, write_baseline
 from reports.columns import views
-from reports.table import _context, build_table, status_line, to_csv, to_latex, to_markdown, write_tables
+from reports.table import (
+    _context,
+    build_table,
+    frontier_block,
+    status_line,
+    to_csv,
+    to_latex,
+    to_markdown,
+    write_tables,
+)
 
 GOLDEN = Path(__file__).parent / "golden"
 
@@ -27,7 +36,7 @@ def test_golden_results_give_exactly_the_expected_csv_latex_and_markdown() -> No
     table = build_table(golden_rows())
     assert to_csv(table) == (GOLDEN / "table.csv").read_text()
     assert to_latex(table) == (GOLDEN / "table.tex").read_text()
-    assert to_markdown(table) == (GOLDEN / "table.md").read_text()
+    assert to_markdown(table) + frontier_block(table) == (GOLDEN / "table.md").read_text()
 
 
 def test_csv_has_the_design_columns_in_order_and_fractions_in_unit_interval() -> None:

@@ -1,0 +1,70 @@
+"""The privacy-utility frontier (docs/results.md section 5): the bank's ATE against the *claimed*
+eps and against the *audited* one, and, per eps, the defense with the lowest ATE among those whose
+claim neither audit refutes.
+
+A claim the audit refutes does not buy the utility it advertises, so the right panel puts each row
+at the step audit's lower bound on its per-step eps, next to its per-step claim, with the ceiling
+of the audit's sample marked (`frontier_plot`, reports/eps_plots.py). Drawn from the table's cells only.
+"""
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+
+Cell = float | str | None  # a table cell, as reports/table.py builds them
+REFUTED = "violated"
+VERDICTS = ("verdict_step", "verdict_onerun")
+
+
+def num(v: Cell) -> float | None:
+    return float(v) if isinstance(v, int | float) and math.isfinite(float(v)) else None
+
+
+def bar(row: dict[str, Cell]) -> float | None:
+    """A row's ATE error bar: the sd over seeds when it has several, else the sd over the bank's models."""
+    return num(row.get("ate_std")) if num(row.get("ate_std")) is not None else num(row.get("ate_sd"))
+
+
+def refuted_by(row: dict[str, Cell]) -> list[str]:
+    """The audits whose verdict on the row's claim is 'violated'."""
+    return [v.removeprefix("verdict_").replace("onerun", "one-run") for v in VERDICTS if row.get(v) == REFUTED]
+
+
+def _fmt_ate(row: dict[str, Cell]) -> str:
+    b = bar(row)
+    return f"{float(row['ate']):.2f} m" + (f" (sd {b:.2f})" if b is not None else "")
+
+
+def frontier_sentences(table: list[dict[str, Cell]]) -> list[str]:
+    """One sentence per eps: the lowest bank ATE among the rows whose claim no audit refutes, the
+    rows within two error bars of it (not told apart), and the rows refuted or without an ATE."""
+    by_eps: dict[float, list[dict[str, Cell]]] = defaultdict(list)
+    for row in table:
+        if row.get("eps_target") is not None:
+            by_eps[float(row["eps_target"])].append(row)
+    out = []
+    for eps in sorted(by_eps):
+        rows = by_eps[eps]
+        refuted = [r for r in rows if refuted_by(r)]
+        kept = [r for r in rows if not refuted_by(r) and num(r.get("ate")) is not None]
+        missing = [r for r in rows if not refuted_by(r) and num(r.get("ate")) is None]
+        parts = []
+        if kept:
+            best = min(kept, key=lambda r: float(r["ate"]))
+            b0 = bar(best) or 0.0
+            close = [r for r in kept if r is not best
+                     and float(r["ate"]) - float(best["ate"]) <= 2 * max(b0, bar(r) or 0.0)]
+            parts.append(f"lowest ATE among the claims no audit refutes: `{best['defense']}` {_fmt_ate(best)}")
+            if close:
+                parts.append("within two error bars of it, so not told apart: "
+                             + ", ".join(f"`{r['defense']}` {_fmt_ate(r)}" for r in close))
+        else:
+            parts.append("no defense whose claim the audits do not refute has an ATE")
+        if refuted:
+            parts.append("refuted, so not compared: " + ", ".join(
+                f"`{r['defense']}` ({' and '.join(refuted_by(r))} audit)" for r in refuted))
+        if missing:
+            parts.append("no ATE (" + ", ".join(
+                f"`{r['defense']}`{': diverged' if r.get('diverged') else ''}" for r in missing) + ")")
+        out.append(f"eps {eps:g}: " + "; ".join(parts) + ".")
+    return out
