@@ -221,7 +221,8 @@ CATALOGUE: tuple[Column, ...] = (
       tolerance=0.15, description="mean RS of the headline attack's reconstructions with their source windows"),
     C(name="gia_success", source=(GIA_BEST, "success"), kind="fraction", summary_at=220, status_at=70,
       interval=("gia_success_lo", "gia_success_hi"), sample_size=("gia_n", "windows"), gate="rising", tolerance=0.50,
-      description="fraction of windows with RS >= 0.7 and the source identified top-1 among 999 distractors"),
+      description="fraction of windows with RS >= 0.7 and the source identified top-1 among 999 distractors; "
+                  "a lower bound: success still rose with the budget (docs/methods.md section 3.7)"),
     C(name="gia_success_lo", source=(GIA_BEST, "success_lo"), kind="fraction", gate="rising", tolerance=0.50,
       description="lower end of `gia_success`'s 95 % Clopper-Pearson interval"),
     C(name="gia_success_hi", source=(GIA_BEST, "success_hi"), kind="fraction", gate="rising", tolerance=0.50,

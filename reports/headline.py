@@ -50,7 +50,7 @@ def _bound(row: dict[str, Cell], col: str) -> str:
 HEADLINE_HEAD = ("defense", "unit", "eps", "claim: run / step", "step eps_lb (ceiling)", "verdict",
                  "one-run eps_lb (ceiling)", "verdict", "MIA: attack, AUC [95 %], n", "MIA per target: mean (min-max)",
                  "memorisation [95 %]",
-                 "GIA success % [95 %] of n",
+                 "GIA success % [95 %] of n (a lower bound)",
                  "TRA calibrated AUC [95 %], n", "ATE, bank mean (sd), m", "naive ATE, m")
 
 
