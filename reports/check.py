@@ -12,7 +12,10 @@ column with a value and an absolute tolerance, plus the audit verdicts:
 "higher = stronger attack"), when a sample size (gia_n, tra_n; mia_fpr_min rising) shrank, when a
 proven guarantee's verdict is `violated`, when any verdict turns
 from not violated to `violated`, or when the run lacks a row or a number the baseline has (a gate
-that cannot compare must not pass). Which columns are gated, in which direction and with which
+that cannot compare must not pass). A `violated` verdict fails the gate only if it survives Holm's
+step-down correction over every audit verdict the run's rows give (each audit tests its claim at
+5 %; a run of 7 rows x 2 audits would otherwise fail by chance far more often than 5 %): `holm`.
+Which columns are gated, in which direction and with which
 default tolerance is each column's own record in the catalogue (`reports/columns.py`), so a
 tolerance follows its column's name. Tolerances: with one seed, those defaults, sized from the
 seed-to-seed spread measured on the `smoke` profile (docs/gate.md); with several seeds, the
@@ -34,6 +37,8 @@ from reports.table import row_label
 
 FORMAT = 1
 Z_SEEDS = 3.0
+FAMILY_ALPHA = 0.05  # the gate's family-wise error rate over its audit verdicts
+P_OF_VERDICT = {"verdict_step": "p_step", "verdict_onerun": "p_onerun"}  # each verdict's p-value column
 Cell = float | str | None
 
 
@@ -98,9 +103,38 @@ def read_baseline(path: str | Path) -> dict[str, Any]:
     return data
 
 
+def holm(p_values: list[float], alpha: float = FAMILY_ALPHA) -> list[bool]:
+    """Holm's step-down procedure: which hypotheses are rejected with family-wise error <= alpha
+    (S. Holm, "A simple sequentially rejective multiple test procedure", Scand. J. Statist. 1979)."""
+    order = sorted(range(len(p_values)), key=lambda i: p_values[i])
+    rejected = [False] * len(p_values)
+    for rank, i in enumerate(order):
+        if p_values[i] > alpha / (len(p_values) - rank):
+            break
+        rejected[i] = True
+    return rejected
+
+
+def significant_violations(table: list[dict[str, Cell]], alpha: float = FAMILY_ALPHA) -> set[tuple]:
+    """(row key, verdict column) of the `violated` verdicts that Holm's correction keeps, over every
+    verdict with a claim in the table. A violated verdict without a p-value (a run before the
+    p-values were recorded) counts as significant: the gate must not pass on a missing number."""
+    tests = []
+    for row in table:
+        for vname, pname in P_OF_VERDICT.items():
+            if row.get(vname) not in (None, "n/a"):
+                p = row.get(pname)
+                p = float(p) if isinstance(p, int | float) and math.isfinite(p) else (
+                    0.0 if row.get(vname) == "violated" else 1.0)
+                tests.append(((_key(row["defense"], row["eps_target"]), vname), p, row.get(vname) == "violated"))
+    rejected = holm([p for _, p, _ in tests], alpha)
+    return {key for (key, _, violated), rej in zip(tests, rejected, strict=True) if violated and rej}
+
+
 def check(table: list[dict[str, Cell]], baseline: dict[str, Any]) -> CheckResult:
     """Compare a run's table rows with a baseline; every failure is one readable line."""
     ours = {_key(r["defense"], r["eps_target"]): r for r in table}
+    kept = significant_violations(table)
     failures: list[str] = []
     compared = 0
     view = views()
@@ -126,7 +160,7 @@ def check(table: list[dict[str, Cell]], baseline: dict[str, Any]) -> CheckResult
                                 f"+ tolerance {entry['tolerance']:.4g} ({why})")
         for vname in view.verdicts:
             now, before = row.get(vname), (base.get("verdicts") or {}).get(vname)
-            if now != "violated":
+            if now != "violated" or (key, vname) not in kept:  # not violated, or not after Holm's correction
                 continue
             if row.get("guarantee") == PROVEN:
                 failures.append(f"{_label(key)}: {vname} is violated for a proven {PROVEN} guarantee "

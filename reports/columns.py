@@ -155,6 +155,11 @@ CATALOGUE: tuple[Column, ...] = (
       description="the largest bound the step audit's draws can certify (a perfect test)"),
     C(name="eps_lb_step_gdp", source=(AUDIT_STEP, "eps_lb_gdp"), kind="number", summary_at=80,
       description="the step audit's Gaussian-DP bound: valid only for DP-SGD and AdaCliP, meaningless for SVD ones"),
+    C(name="p_step", source=(AUDIT_STEP, "p_claim"), kind="number",
+      description="the step audit's p-value of the per-step claim (the smallest alpha at which its bound exceeds "
+                  "it); the gate corrects these for multiplicity (docs/gate.md)"),
+    C(name="p_onerun", source=(AUDIT_ONERUN, "p_claim"), kind="number",
+      description="the one-run audit's p-value of the whole-run claim (Steinke et al. 2023, Theorem 5.2)"),
     C(name="verdict_onerun", source=(AUDIT_ONERUN, "verdict"), kind="verdict", summary_at=120, status_at=50,
       description="the one-run audit's verdict on `eps_claimed` (section 5)"),
     C(name="verdict_step", source=(AUDIT_STEP, "verdict"), kind="verdict", summary_at=90, status_at=30,

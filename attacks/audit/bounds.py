@@ -60,6 +60,25 @@ def eps_lb_from_rates(
     return float(eps_from_rates_array(np.asarray(fp), n_neg, np.asarray(fn), n_pos, delta=delta, alpha=alpha))
 
 
+def p_value_from_rates(*, fp: int, n_neg: int, fn: int, n_pos: int, delta: float, eps: float) -> float:
+    """The p-value of "the mechanism is (eps, delta)-DP" from a fixed test's counts: the smallest
+    alpha at which `eps_lb_from_rates` exceeds eps (1 when no alpha does). The bound falls as alpha
+    falls, so the boundary is found by bisection on log alpha (to a relative 1e-6). The gate applies
+    Holm's correction to these (reports/check.py)."""
+    def above(alpha: float) -> bool:
+        return eps_lb_from_rates(fp=fp, n_neg=n_neg, fn=fn, n_pos=n_pos, delta=delta, alpha=alpha) > eps
+
+    if not above(1.0 - 1e-12):
+        return 1.0
+    lo, hi = math.log(1e-300), math.log(1.0 - 1e-12)  # above(exp(hi)) holds
+    if above(math.exp(lo)):
+        return 0.0
+    while hi - lo > 1e-6:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if above(math.exp(mid)) else (mid, hi)
+    return math.exp(hi)
+
+
 def max_certifiable_from_rates(*, n_neg: int, n_pos: int, delta: float, alpha: float = 0.05) -> float:
     """The ceiling of `eps_lb_from_rates` for this sample size: a perfect test (FP = FN = 0)."""
     return eps_lb_from_rates(fp=0, n_neg=n_neg, fn=0, n_pos=n_pos, delta=delta, alpha=alpha)

@@ -25,7 +25,7 @@ import torch
 
 from attacks.audit.blackbox import black_box_one_run
 from attacks.audit.bounds import verdict
-from attacks.audit.one_run import best_one_run_guesses, best_score_and_guesses
+from attacks.audit.one_run import best_one_run_guesses, best_score_and_guesses, one_run_p_value
 from attacks.audit.step import StepAuditConfig, audit_step
 from attacks.audit.whitebox import white_box_one_run
 from attacks.bank import Bank, FamilyResult, Recipe
@@ -81,6 +81,7 @@ def step_audit(target: TrainedModel, recipe: Recipe, windows: WindowSet, train_i
     res = audit_step(defense, pool, config=step, generator=torch_gen(recipe.seed, "audit", "step"))
     return {"eps_lb": res.eps_lb, "eps_lb_gdp": res.eps_lb_gdp, "mu_lb": res.mu_lb,
             "eps_claimed": res.eps_claimed, "verdict": res.verdict, "max_certifiable": res.max_certifiable,
+            "p_claim": res.p_claim,
             "fp": res.fp, "n_neg": res.n_neg, "fn": res.fn, "n_pos": res.n_pos, "n_trials": res.n_trials,
             "n_pilot": res.n_pilot, "fast": float(res.fast), "canary_norm": res.canary_norm,
             "statistic": res.statistic}
@@ -119,11 +120,13 @@ def one_run_audit(recipe: Recipe, windows: WindowSet, train_idx: np.ndarray, val
     out = black_box_one_run(recipe, windows, train_idx, val_idx, heldout_idx, m=cfg.onerun_canaries,
                             cache=cache)
     res = best_one_run_guesses(out.scores, out.included, delta=recipe.delta, beta=cfg.beta)
-    return {**_summary(res, len(out.scores), out.included, out.claim, out.val_loss), "kind": "blackbox"}
+    return {**_summary(res, len(out.scores), out.included, out.claim, out.val_loss, recipe.delta), "kind": "blackbox"}
 
 
-def _summary(res, m: int, included: np.ndarray, proven: float | None, val_loss: float) -> dict:
-    return {"eps_lb": res.eps_lb, "eps_claimed": proven,
+def _summary(res, m: int, included: np.ndarray, proven: float | None, val_loss: float, delta: float) -> dict:
+    h = res.holdout
+    p_claim = None if proven is None else one_run_p_value(m=h.m, r=h.r, v=h.v, eps=proven, delta=delta)
+    return {"eps_lb": res.eps_lb, "eps_claimed": proven, "p_claim": p_claim,
             "verdict": verdict(res.eps_lb, proven, res.holdout.max_certifiable),
             "eps_lb_bonferroni": res.bonferroni.eps_lb, "max_certifiable": res.holdout.max_certifiable,
             "m": m, "r": res.holdout.r, "v": res.holdout.v, "k_plus": res.holdout.k_plus,
@@ -139,7 +142,7 @@ def white_box_audit(recipe: Recipe, windows: WindowSet, train_idx: np.ndarray, v
                             train_cfg=recipe.train_cfg, cache=cache)
     score, res = best_score_and_guesses({"signed": out.scores, "abs": np.abs(out.scores)}, out.included,
                                         delta=recipe.delta, beta=cfg.beta)
-    return {**_summary(res, m, out.included, out.claim, out.val_loss), "canary_norm": out.norm,
+    return {**_summary(res, m, out.included, out.claim, out.val_loss, recipe.delta), "canary_norm": out.norm,
             "kind": "whitebox", "score": score}
 
 

@@ -56,6 +56,7 @@ from attacks.audit.bounds import (
     gdp_epsilon,
     gdp_mu_lower,
     max_certifiable_from_rates,
+    p_value_from_rates,
     verdict,
 )
 from core.config import Config, require
@@ -124,6 +125,7 @@ class StepAuditResult:
     mu_lb: float | None
     eps_claimed: float | None  # per-step claim at `delta` (no subsampling)
     verdict: str
+    p_claim: float | None  # p-value of the claim given the counts (None: no claim)
     statistic: str
     threshold: float
     fp: int
@@ -287,6 +289,8 @@ def _decide(defense: Defense, pilot: list[np.ndarray], evals: list[np.ndarray], 
     res = StepAuditResult(
         defense=defense.name, eps_lb=eps_lb, eps_lb_gdp=None if mu is None else gdp_epsilon(mu, delta),
         mu_lb=mu, eps_claimed=claim, verdict=verdict(eps_lb, claim, ceiling), statistic=stat, threshold=thr,
+        p_claim=None if claim is None else p_value_from_rates(fp=fp, n_neg=n_neg, fn=fn, n_pos=n_pos, delta=delta,
+                                                              eps=claim),
         fp=fp, n_neg=n_neg, fn=fn, n_pos=n_pos, max_certifiable=ceiling, n_trials=y.size, n_pilot=y_pilot.size,
         fast=fast, delta=delta, alpha=cfg.alpha, canary_param=param, canary_index=cell, canary_norm=n_c,
         scores=s, included=y,
