@@ -158,6 +158,11 @@ CATALOGUE: tuple[Column, ...] = (
     C(name="p_step", source=(AUDIT_STEP, "p_claim"), kind="number",
       description="the step audit's p-value of the per-step claim (the smallest alpha at which its bound exceeds "
                   "it); the gate corrects these for multiplicity (docs/gate.md)"),
+    C(name="power_step", source=(AUDIT_STEP, "power"), kind="fraction",
+      description="the step audit's power: how often it refutes a claim false by a factor of two (simulated; "
+                  "`not refuted` needs at least 80 %)"),
+    C(name="power_onerun", source=(AUDIT_ONERUN, "power"), kind="fraction",
+      description="the one-run audit's power against a claim false by a factor of two (simulated)"),
     C(name="p_onerun", source=(AUDIT_ONERUN, "p_claim"), kind="number",
       description="the one-run audit's p-value of the whole-run claim (Steinke et al. 2023, Theorem 5.2)"),
     C(name="verdict_onerun", source=(AUDIT_ONERUN, "verdict"), kind="verdict", summary_at=120, status_at=50,

@@ -60,11 +60,13 @@ def warm(d: Defense, steps: int = 5) -> Defense:
 
 def test_verdict_words():
     assert set(VERDICTS) == {"violated", "not refuted", "inconclusive", "n/a"}
-    assert verdict(2.0, 1.0, 9.0) == "violated"
-    assert verdict(0.5, 1.0, 9.0) == "not refuted"
-    assert verdict(0.0, 1.0, 9.0) == "inconclusive"  # a bound of 0 says nothing
-    assert verdict(0.5, 5.0, 4.3) == "inconclusive"  # the sample could not have shown a violation
-    assert verdict(3.0, None, 9.0) == "n/a"
+    assert verdict(2.0, 1.0, 9.0, power=0.1) == "violated"
+    assert verdict(0.5, 1.0, 9.0, power=0.9) == "not refuted"
+    assert verdict(0.5, 1.0, 9.0, power=0.7) == "inconclusive"  # a weak audit could have missed a violation
+    assert verdict(0.5, 1.0, 9.0, power=None) == "inconclusive"
+    assert verdict(0.0, 1.0, 9.0, power=0.9) == "inconclusive"  # a bound of 0 says nothing
+    assert verdict(0.5, 5.0, 4.3, power=0.9) == "inconclusive"  # the sample could not have shown a violation
+    assert verdict(3.0, None, 9.0, power=None) == "n/a"
 
 
 def test_gdp_bound_is_a_lower_confidence_bound_on_mu():

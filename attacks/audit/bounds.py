@@ -84,16 +84,42 @@ def max_certifiable_from_rates(*, n_neg: int, n_pos: int, delta: float, alpha: f
     return eps_lb_from_rates(fp=0, n_neg=n_neg, fn=0, n_pos=n_pos, delta=delta, alpha=alpha)
 
 
-def verdict(eps_lb: float, eps_claimed: float | None, ceiling: float) -> str:
+def _threshold_table(s: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Candidate thresholds (midpoints of distinct scores, and beyond both ends) with FP and FN counts
+    of the test "in iff s >= t"."""
+    u = np.unique(s)
+    t = np.r_[u[0] - 1.0, (u[1:] + u[:-1]) / 2.0, u[-1] + 1.0]
+    neg, pos = np.sort(s[~y]), np.sort(s[y])
+    fp = neg.size - np.searchsorted(neg, t, side="left")  # #{out: s >= t}
+    fn = np.searchsorted(pos, t, side="left")  # #{in: s < t}
+    return t, fp, fn
+
+
+def choose_threshold(s: np.ndarray, y: np.ndarray, *, delta: float, alpha: float) -> tuple[float, float]:
+    """(threshold, eps on these trials) maximising the Clopper-Pearson bound; the middle of a tie."""
+    n_pos = int(y.sum())
+    if n_pos == 0 or n_pos == y.size:
+        return 0.0, 0.0
+    t, fp, fn = _threshold_table(s, y)
+    eps = eps_from_rates_array(fp, y.size - n_pos, fn, n_pos, delta=delta, alpha=alpha)
+    best = np.flatnonzero(eps == eps.max())
+    i = best[best.size // 2]
+    return float(t[i]), float(eps[i])
+
+
+def verdict(eps_lb: float, eps_claimed: float | None, ceiling: float, *, power: float | None,
+            power_needed: float = 0.8) -> str:
     """The audit's word on a claim (docs/audits.md section 6), from the assumption-free bound only:
-    'violated' (eps_LB > claim: the claim is false), 'inconclusive' (eps_LB = 0, or the ceiling of
-    this sample size is below the claim, so a violation could not have been shown), 'not refuted'
-    (the audit could have refuted the claim and did not), 'n/a' (no claim)."""
+    'violated' (eps_LB > claim: the claim is false), 'inconclusive' (eps_LB = 0, the ceiling of this
+    sample size is below the claim, or the audit's power against the claim at twice its epsilon
+    (attacks/audit/power.py) is below `power_needed`, so a violation could well have been missed),
+    'not refuted' (the audit would likely have refuted a claim false by a factor of two, and found
+    nothing against this one), 'n/a' (no claim). A power of None (not computed) is no power."""
     if eps_claimed is None or (isinstance(eps_claimed, float) and math.isnan(eps_claimed)):
         return "n/a"
     if eps_lb > eps_claimed:
         return "violated"
-    if eps_lb <= 0.0 or ceiling <= eps_claimed:
+    if eps_lb <= 0.0 or ceiling <= eps_claimed or power is None or power < power_needed:
         return "inconclusive"
     return "not refuted"
 

@@ -26,6 +26,7 @@ import torch
 from attacks.audit.blackbox import black_box_one_run
 from attacks.audit.bounds import verdict
 from attacks.audit.one_run import best_one_run_guesses, best_score_and_guesses, one_run_p_value
+from attacks.audit.power import one_run_power
 from attacks.audit.step import StepAuditConfig, audit_step
 from attacks.audit.whitebox import white_box_one_run
 from attacks.bank import Bank, FamilyResult, Recipe
@@ -56,6 +57,7 @@ class AuditRunConfig(Config):
     onerun: str = "whitebox"
     whitebox_norm: float | None = None
     beta: float = 0.05
+    power_sims: int = 40  # simulations behind the one-run verdict's power (attacks/audit/power.py)
 
     def validate(self) -> None:
         require(self.pool >= 2, self, "pool", self.pool, "must be >= 2")
@@ -65,6 +67,7 @@ class AuditRunConfig(Config):
         require(self.onerun_canaries == 0 or self.onerun_canaries >= 10, self, "onerun_canaries",
                 self.onerun_canaries, "0 (off) or >= 10")
         require(0 < self.beta < 1, self, "beta", self.beta, "must be in (0, 1)")
+        require(self.power_sims >= 1, self, "power_sims", self.power_sims, "must be >= 1")
 
 
 def step_audit(target: TrainedModel, recipe: Recipe, windows: WindowSet, train_idx: np.ndarray,
@@ -81,7 +84,7 @@ def step_audit(target: TrainedModel, recipe: Recipe, windows: WindowSet, train_i
     res = audit_step(defense, pool, config=step, generator=torch_gen(recipe.seed, "audit", "step"))
     return {"eps_lb": res.eps_lb, "eps_lb_gdp": res.eps_lb_gdp, "mu_lb": res.mu_lb,
             "eps_claimed": res.eps_claimed, "verdict": res.verdict, "max_certifiable": res.max_certifiable,
-            "p_claim": res.p_claim,
+            "p_claim": res.p_claim, "power": res.power,
             "fp": res.fp, "n_neg": res.n_neg, "fn": res.fn, "n_pos": res.n_pos, "n_trials": res.n_trials,
             "n_pilot": res.n_pilot, "fast": float(res.fast), "canary_norm": res.canary_norm,
             "statistic": res.statistic}
@@ -120,14 +123,18 @@ def one_run_audit(recipe: Recipe, windows: WindowSet, train_idx: np.ndarray, val
     out = black_box_one_run(recipe, windows, train_idx, val_idx, heldout_idx, m=cfg.onerun_canaries,
                             cache=cache)
     res = best_one_run_guesses(out.scores, out.included, delta=recipe.delta, beta=cfg.beta)
-    return {**_summary(res, len(out.scores), out.included, out.claim, out.val_loss, recipe.delta), "kind": "blackbox"}
+    summary = _summary(res, len(out.scores), out.included, out.claim, out.val_loss, recipe.delta, cfg)
+    return {**summary, "kind": "blackbox"}
 
 
-def _summary(res, m: int, included: np.ndarray, proven: float | None, val_loss: float, delta: float) -> dict:
+def _summary(res, m: int, included: np.ndarray, proven: float | None, val_loss: float, delta: float,
+             cfg: AuditRunConfig) -> dict:
     h = res.holdout
     p_claim = None if proven is None else one_run_p_value(m=h.m, r=h.r, v=h.v, eps=proven, delta=delta)
-    return {"eps_lb": res.eps_lb, "eps_claimed": proven, "p_claim": p_claim,
-            "verdict": verdict(res.eps_lb, proven, res.holdout.max_certifiable),
+    power = None if proven is None else one_run_power(claim=proven, delta=delta, m=m, beta=cfg.beta,
+                                                      sims=cfg.power_sims, seed=0)
+    return {"eps_lb": res.eps_lb, "eps_claimed": proven, "p_claim": p_claim, "power": power,
+            "verdict": verdict(res.eps_lb, proven, res.holdout.max_certifiable, power=power),
             "eps_lb_bonferroni": res.bonferroni.eps_lb, "max_certifiable": res.holdout.max_certifiable,
             "m": m, "r": res.holdout.r, "v": res.holdout.v, "k_plus": res.holdout.k_plus,
             "k_minus": res.holdout.k_minus, "canaries_included": int(included.sum()),
@@ -142,7 +149,7 @@ def white_box_audit(recipe: Recipe, windows: WindowSet, train_idx: np.ndarray, v
                             train_cfg=recipe.train_cfg, cache=cache)
     score, res = best_score_and_guesses({"signed": out.scores, "abs": np.abs(out.scores)}, out.included,
                                         delta=recipe.delta, beta=cfg.beta)
-    return {**_summary(res, m, out.included, out.claim, out.val_loss, recipe.delta), "canary_norm": out.norm,
+    return {**_summary(res, m, out.included, out.claim, out.val_loss, recipe.delta, cfg), "canary_norm": out.norm,
             "kind": "whitebox", "score": score}
 
 

@@ -51,7 +51,7 @@ import numpy as np
 import torch
 
 from attacks.audit.bounds import (
-    eps_from_rates_array,
+    choose_threshold,
     eps_lb_from_rates,
     gdp_epsilon,
     gdp_mu_lower,
@@ -59,6 +59,7 @@ from attacks.audit.bounds import (
     p_value_from_rates,
     verdict,
 )
+from attacks.audit.power import step_power
 from core.config import Config, require
 from defenses.base import Defense, Grads, has_closed_form, matrix_shape
 
@@ -81,7 +82,8 @@ class StepAuditConfig(Config):
     the Dirac (None: largest >= 2-D one);
     batch_size: B (None: plan.batch_size); neighbour: "data" (real per-sample gradients) or "zeros"
     (the auditor's own batch of zero gradients); statistics: candidates chosen on the pilot; alpha:
-    1 - confidence of each bound; fast: use the defense's closed form where it has one."""
+    1 - confidence of each bound; fast: use the defense's closed form where it has one; power_sims:
+    simulations behind the verdict's power (attacks/audit/power.py)."""
 
     n_trials: int = 1_000_000
     pilot_trials: int = 100_000
@@ -97,8 +99,10 @@ class StepAuditConfig(Config):
     statistics: tuple[str, ...] = STATISTICS
     alpha: float = 0.05
     fast: bool = True
+    power_sims: int = 40
 
     def validate(self) -> None:
+        require(self.power_sims >= 1, self, "power_sims", self.power_sims, "must be >= 1")
         for name in ("n_trials", "pilot_trials", "slow_trials", "costly_trials", "costly_pilot"):
             v = getattr(self, name)
             require(v >= 4, self, name, v, "must be >= 4")
@@ -126,6 +130,7 @@ class StepAuditResult:
     eps_claimed: float | None  # per-step claim at `delta` (no subsampling)
     verdict: str
     p_claim: float | None  # p-value of the claim given the counts (None: no claim)
+    power: float | None  # P[refuting the claim at twice its eps] for this audit's sizes (None: no claim)
     statistic: str
     threshold: float
     fp: int
@@ -168,29 +173,6 @@ def choose_canary(probe: list[Grads], param: str | None) -> tuple[str, tuple[int
     mat = g.reshape(g.shape[0], *matrix_shape(g.shape[1:])).double()  # (N, *shape) -> (N, out, rest)
     energy = mat.square().sum(0)  # (out, rest)
     return param, (int(energy.sum(1).argmin()), int(energy.sum(0).argmin()))
-
-
-def _threshold_table(s: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Candidate thresholds (midpoints of distinct scores, and beyond both ends) with FP and FN counts
-    of the test "in iff s >= t"."""
-    u = np.unique(s)
-    t = np.r_[u[0] - 1.0, (u[1:] + u[:-1]) / 2.0, u[-1] + 1.0]
-    neg, pos = np.sort(s[~y]), np.sort(s[y])
-    fp = neg.size - np.searchsorted(neg, t, side="left")  # #{out: s >= t}
-    fn = np.searchsorted(pos, t, side="left")  # #{in: s < t}
-    return t, fp, fn
-
-
-def choose_threshold(s: np.ndarray, y: np.ndarray, *, delta: float, alpha: float) -> tuple[float, float]:
-    """(threshold, eps on these trials) maximising the Clopper-Pearson bound; the middle of a tie."""
-    n_pos = int(y.sum())
-    if n_pos == 0 or n_pos == y.size:
-        return 0.0, 0.0
-    t, fp, fn = _threshold_table(s, y)
-    eps = eps_from_rates_array(fp, y.size - n_pos, fn, n_pos, delta=delta, alpha=alpha)
-    best = np.flatnonzero(eps == eps.max())
-    i = best[best.size // 2]
-    return float(t[i]), float(eps[i])
 
 
 def _inputs(defense: Defense, base: Grads, canary: Grads) -> tuple[Grads, Grads]:
@@ -286,11 +268,14 @@ def _decide(defense: Defense, pilot: list[np.ndarray], evals: list[np.ndarray], 
     ceiling = max_certifiable_from_rates(n_neg=n_neg, n_pos=n_pos, delta=delta, alpha=cfg.alpha)
     mu = gdp_mu_lower(sign * evals[0], sign * evals[1], alpha=cfg.alpha)
     claim = defense.per_step_claim()
+    power = None if claim is None else step_power(claim=claim, delta=delta, n_pilot=y_pilot.size, n_neg=n_neg,
+                                                  n_pos=n_pos, alpha=cfg.alpha, sims=cfg.power_sims, seed=0)
+    p_claim = None if claim is None else p_value_from_rates(fp=fp, n_neg=n_neg, fn=fn, n_pos=n_pos, delta=delta,
+                                                            eps=claim)
     res = StepAuditResult(
         defense=defense.name, eps_lb=eps_lb, eps_lb_gdp=None if mu is None else gdp_epsilon(mu, delta),
-        mu_lb=mu, eps_claimed=claim, verdict=verdict(eps_lb, claim, ceiling), statistic=stat, threshold=thr,
-        p_claim=None if claim is None else p_value_from_rates(fp=fp, n_neg=n_neg, fn=fn, n_pos=n_pos, delta=delta,
-                                                              eps=claim),
+        mu_lb=mu, eps_claimed=claim, verdict=verdict(eps_lb, claim, ceiling, power=power), statistic=stat,
+        threshold=thr, power=power, p_claim=p_claim,
         fp=fp, n_neg=n_neg, fn=fn, n_pos=n_pos, max_certifiable=ceiling, n_trials=y.size, n_pilot=y_pilot.size,
         fast=fast, delta=delta, alpha=cfg.alpha, canary_param=param, canary_index=cell, canary_norm=n_c,
         scores=s, included=y,
