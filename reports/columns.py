@@ -154,7 +154,8 @@ CATALOGUE: tuple[Column, ...] = (
     C(name="eps_lb_step_max", source=(AUDIT_STEP, "max_certifiable"), kind="number", summary_at=70, spread=False,
       description="the largest bound the step audit's draws can certify (a perfect test)"),
     C(name="eps_lb_step_gdp", source=(AUDIT_STEP, "eps_lb_gdp"), kind="number", summary_at=80,
-      description="the step audit's Gaussian-DP bound: valid only for DP-SGD and AdaCliP, meaningless for SVD ones"),
+      description="the step audit's Gaussian-DP bound; empty where the scores fail the normality or "
+                  "equal-variance diagnostic (p < 0.001; an SVD projection, for example)"),
     C(name="p_step", source=(AUDIT_STEP, "p_claim"), kind="number",
       description="the step audit's p-value of the per-step claim (the smallest alpha at which its bound exceeds "
                   "it); the gate corrects these for multiplicity (docs/gate.md)"),

@@ -296,3 +296,21 @@ def test_a_costly_closed_form_is_capped_and_gani_dp_is_not_refuted():
     res = audit_step(d, pool(), config=cfg, generator=gen(0))
     assert res.fast and res.n_trials == 4000 and res.n_pilot == 1000
     assert res.verdict != "violated" and res.eps_lb <= res.eps_claimed  # post-processing of DP-SGD
+
+
+def test_the_gdp_diagnostics_accept_gaussian_worlds_and_reject_others():
+    from attacks.audit.bounds import gdp_diagnostics, gdp_valid
+    rng = np.random.default_rng(0)
+    gauss = gdp_diagnostics(rng.normal(0, 1, 20_000), rng.normal(0.5, 1, 20_000))
+    skewed = gdp_diagnostics(rng.normal(0, 1, 20_000), rng.gamma(2.0, 1.0, 20_000))
+    wider = gdp_diagnostics(rng.normal(0, 1, 20_000), rng.normal(0.5, 1.3, 20_000))
+    assert gdp_valid(*gauss) and not gdp_valid(*skewed) and not gdp_valid(*wider)
+    assert wider[0] >= 1e-3 > wider[1]  # normal, but two variances: the equal-variance test is the one that fails
+
+
+def test_a_low_rank_release_gets_no_gdp_bound_and_dpsgd_keeps_it():
+    cfg = StepAuditConfig(n_trials=20_000, pilot_trials=2_000)
+    dp = audit_step(make("dpsgd"), pool(), config=cfg, generator=gen(6))
+    low = audit_step(warm(make("gani")), pool(), config=cfg, generator=gen(6))
+    assert dp.eps_lb_gdp is not None and dp.gdp_normal_p >= 1e-3
+    assert low.eps_lb_gdp is None and min(low.gdp_normal_p, low.gdp_equal_var_p) < 1e-3

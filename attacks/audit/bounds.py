@@ -158,6 +158,25 @@ def gdp_mu_lower(x0: np.ndarray, x1: np.ndarray, *, alpha: float = 0.05) -> floa
     return max(0.0, diff_lo) / sd_hi
 
 
+GDP_DIAGNOSTIC_N = 5000  # draws per world the diagnostics read (enough to see a projection's shape)
+GDP_DIAGNOSTIC_P = 1e-3  # below this, the Gaussian model is rejected and no GDP bound is reported
+
+
+def gdp_diagnostics(x0: np.ndarray, x1: np.ndarray) -> tuple[float, float]:
+    """(normality p, equal-variance p) of the two worlds' scores, each on its first
+    `GDP_DIAGNOSTIC_N` draws: the smaller D'Agostino-Pearson p of the two worlds, and Levene's p.
+    The GDP bound assumes both; `gdp_valid` reads them."""
+    a, b = np.asarray(x0, float)[:GDP_DIAGNOSTIC_N], np.asarray(x1, float)[:GDP_DIAGNOSTIC_N]
+    if a.size < 20 or b.size < 20 or a.std() == 0 or b.std() == 0:
+        return 0.0, 0.0
+    normal = min(float(stats.normaltest(a).pvalue), float(stats.normaltest(b).pvalue))
+    return normal, float(stats.levene(a, b).pvalue)
+
+
+def gdp_valid(normal_p: float, equal_var_p: float) -> bool:
+    return normal_p >= GDP_DIAGNOSTIC_P and equal_var_p >= GDP_DIAGNOSTIC_P
+
+
 def gdp_epsilon(mu: float, delta: float) -> float:
     """eps at `delta` of mu-GDP: the Gaussian mechanism with sensitivity 1 and std 1 / mu."""
     if mu <= 0.0:

@@ -83,6 +83,7 @@ def step_audit(target: TrainedModel, recipe: Recipe, windows: WindowSet, train_i
                                                         n_pool // 2))
     res = audit_step(defense, pool, config=step, generator=torch_gen(recipe.seed, "audit", "step"))
     return {"eps_lb": res.eps_lb, "eps_lb_gdp": res.eps_lb_gdp, "mu_lb": res.mu_lb,
+            "gdp_normal_p": res.gdp_normal_p, "gdp_equal_var_p": res.gdp_equal_var_p,
             "eps_claimed": res.eps_claimed, "verdict": res.verdict, "max_certifiable": res.max_certifiable,
             "p_claim": res.p_claim, "power": res.power,
             "fp": res.fp, "n_neg": res.n_neg, "fn": res.fn, "n_pos": res.n_pos, "n_trials": res.n_trials,

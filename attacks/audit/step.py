@@ -53,8 +53,10 @@ import torch
 from attacks.audit.bounds import (
     choose_threshold,
     eps_lb_from_rates,
+    gdp_diagnostics,
     gdp_epsilon,
     gdp_mu_lower,
+    gdp_valid,
     max_certifiable_from_rates,
     p_value_from_rates,
     verdict,
@@ -125,7 +127,9 @@ class StepAuditResult:
 
     defense: str
     eps_lb: float  # assumption-free (Clopper-Pearson)
-    eps_lb_gdp: float | None  # Gaussian-DP; None where a world's statistic has no spread
+    eps_lb_gdp: float | None  # Gaussian-DP; None where a world has no spread or the diagnostics reject the model
+    gdp_normal_p: float  # the smaller normality p-value of the two worlds (bounds.gdp_diagnostics)
+    gdp_equal_var_p: float  # Levene's p-value of one common variance
     mu_lb: float | None
     eps_claimed: float | None  # per-step claim at `delta` (no subsampling)
     verdict: str
@@ -268,7 +272,9 @@ def _decide(defense: Defense, pilot: list[np.ndarray], evals: list[np.ndarray], 
     fp, fn = int(((s >= thr) & ~y).sum()), int(((s < thr) & y).sum())
     eps_lb = eps_lb_from_rates(fp=fp, n_neg=n_neg, fn=fn, n_pos=n_pos, delta=delta, alpha=cfg.alpha)
     ceiling = max_certifiable_from_rates(n_neg=n_neg, n_pos=n_pos, delta=delta, alpha=cfg.alpha)
-    mu = gdp_mu_lower(sign * evals[0], sign * evals[1], alpha=cfg.alpha)
+    normal_p, equal_var_p = gdp_diagnostics(evals[0], evals[1])
+    # the GDP bound only where its model holds: both worlds Gaussian with one variance
+    mu = gdp_mu_lower(sign * evals[0], sign * evals[1], alpha=cfg.alpha) if gdp_valid(normal_p, equal_var_p) else None
     claim = defense.per_step_claim()
     power = None if claim is None else step_power(claim=claim, delta=delta, n_pilot=y_pilot.size, n_neg=n_neg,
                                                   n_pos=n_pos, alpha=cfg.alpha, sims=cfg.power_sims, seed=0)
@@ -277,7 +283,7 @@ def _decide(defense: Defense, pilot: list[np.ndarray], evals: list[np.ndarray], 
     res = StepAuditResult(
         defense=defense.name, eps_lb=eps_lb, eps_lb_gdp=None if mu is None else gdp_epsilon(mu, delta),
         mu_lb=mu, eps_claimed=claim, verdict=verdict(eps_lb, claim, ceiling, power=power), statistic=stat,
-        threshold=thr, power=power, p_claim=p_claim,
+        threshold=thr, power=power, p_claim=p_claim, gdp_normal_p=normal_p, gdp_equal_var_p=equal_var_p,
         fp=fp, n_neg=n_neg, fn=fn, n_pos=n_pos, max_certifiable=ceiling, n_trials=y.size, n_pilot=y_pilot.size,
         fast=fast, delta=delta, alpha=cfg.alpha, canary_param=param, canary_index=cell, canary_norm=n_c,
         scores=s, included=y,
