@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from attacks.audit.bounds import eps_from_rates_array, eps_lb_from_rates, max_certifiable_from_rates
+from attacks.audit.bounds import eps_lb_from_rates, max_certifiable_from_rates
 from attacks.audit.one_run import (
     best_one_run_guesses,
     eps_lb_one_run,
@@ -117,30 +117,3 @@ def test_threshold_choice_matches_brute_force():
     assert eps == pytest.approx(brute, rel=1e-12)
     fp, fn = int(((s >= thr) & ~y).sum()), int(((s < thr) & y).sum())
     assert eps_lb_from_rates(fp=fp, n_neg=int((~y).sum()), fn=fn, n_pos=int(y.sum()), delta=1e-5) == eps
-
-
-def test_scoring_the_pilot_at_the_evaluations_size_matches_brute_force_and_pays() -> None:
-    """With n_eval the pilot's rates are scored as counts at the evaluation's sizes (brute force over
-    thresholds agrees), and on a Gaussian shift that raises the mean bound the evaluation certifies."""
-    from scipy.stats import norm
-    rng = np.random.default_rng(3)
-    y = rng.random(400) < 0.5
-    s = rng.normal(size=400) + 1.5 * y
-    n_neg, n_pos = int((~y).sum()), int(y.sum())
-    thr, eps = choose_threshold(s, y, delta=1e-5, alpha=0.05, n_eval=(4000, 4000))
-    brute = max(float(eps_from_rates_array(np.asarray(((s >= t) & ~y).sum() * 4000 / n_neg), 4000,
-                                           np.asarray(((s < t) & y).sum() * 4000 / n_pos), 4000, delta=1e-5,
-                                           alpha=0.05)) for t in np.r_[np.unique(s), np.inf])
-    assert eps == pytest.approx(brute, rel=1e-12)
-    mu, n_pilot, n_eval = 1 / 1.17, 20_000, 200_000
-    yp = np.r_[np.zeros(n_pilot // 2, bool), np.ones(n_pilot // 2, bool)]
-    gain = []
-    for _ in range(30):  # paired: the same pilot, both ways of choosing
-        sp = rng.standard_normal(n_pilot) + mu * yp
-        out = []
-        for size in (None, (n_eval, n_eval)):
-            t, _ = choose_threshold(sp, yp, delta=1e-5, alpha=0.05, n_eval=size)
-            fp, fn = rng.binomial(n_eval, norm.sf(t)), rng.binomial(n_eval, norm.cdf(t - mu))
-            out.append(eps_lb_from_rates(fp=int(fp), n_neg=n_eval, fn=int(fn), n_pos=n_eval, delta=1e-5))
-        gain.append(out[1] - out[0])
-    assert np.mean(gain) > 0.0  # seed fixed; the mean gain was 0.09 at the default profile's sizes

@@ -95,24 +95,13 @@ def _threshold_table(s: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return t, fp, fn
 
 
-def choose_threshold(s: np.ndarray, y: np.ndarray, *, delta: float, alpha: float,
-                     n_eval: tuple[int, int] | None = None) -> tuple[float, float]:
-    """(threshold, eps) maximising the Clopper-Pearson bound; the middle of a tie.
-
-    n_eval: the (negative, positive) sample sizes the chosen threshold will be evaluated on. The
-    pilot's rates are then scored as the bound those sizes would give at the same rates (counts scaled
-    to n_eval), because the best threshold depends on the sample: a larger evaluation resolves rarer
-    errors, so it pays to go further into the tails than the pilot's own sample would (docs/audits.md
-    section 2). None: the bound on the pilot's own counts."""
+def choose_threshold(s: np.ndarray, y: np.ndarray, *, delta: float, alpha: float) -> tuple[float, float]:
+    """(threshold, eps on these trials) maximising the Clopper-Pearson bound; the middle of a tie."""
     n_pos = int(y.sum())
     if n_pos == 0 or n_pos == y.size:
         return 0.0, 0.0
     t, fp, fn = _threshold_table(s, y)
-    n_neg = y.size - n_pos
-    if n_eval is not None:
-        fp, fn = fp * (n_eval[0] / n_neg), fn * (n_eval[1] / n_pos)  # the same rates at the evaluation's sizes
-        n_neg, n_pos = n_eval
-    eps = eps_from_rates_array(fp, n_neg, fn, n_pos, delta=delta, alpha=alpha)
+    eps = eps_from_rates_array(fp, y.size - n_pos, fn, n_pos, delta=delta, alpha=alpha)
     best = np.flatnonzero(eps == eps.max())
     i = best[best.size // 2]
     return float(t[i]), float(eps[i])

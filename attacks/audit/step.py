@@ -258,10 +258,8 @@ def _decide(defense: Defense, pilot: list[np.ndarray], evals: list[np.ndarray], 
     sign = 1.0 if pilot[1].mean() >= pilot[0].mean() else -1.0  # orient "inner": the canary raises it
     transform = {"inner": lambda r: sign * r, "abs": np.abs}
     best = None
-    n_eval = (evals[0].size, evals[1].size)
     for stat in cfg.statistics:
-        thr, e_pilot = choose_threshold(transform[stat](raw_pilot), y_pilot, delta=delta, alpha=cfg.alpha,
-                                        n_eval=n_eval)
+        thr, e_pilot = choose_threshold(transform[stat](raw_pilot), y_pilot, delta=delta, alpha=cfg.alpha)
         if best is None or e_pilot > best[2]:
             best = (stat, thr, e_pilot)
     stat, thr, _ = best
