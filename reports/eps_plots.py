@@ -247,6 +247,7 @@ def frontier_plot(table: list[dict[str, Cell]], path: Path) -> bool:
         set_formatter(LogFormatter())
     right.set(xlabel="audited per-step eps: step audit's lower bound (hollow: the per-step claim)",
               title="utility at the audited eps")
-    right.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+    handles, _ = right.get_legend_handles_labels()
+    (right if handles else left).legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     save(fig, path)
     return True

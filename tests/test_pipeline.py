@@ -110,7 +110,7 @@ def test_family_results_use_schema_components() -> None:
     assert schema.gia_component("invertgrad", "final") == "gia.invertgrad.final"
     assert schema.gia_component("adaptive", "early", 4) == "gia.adaptive.early.b4"
     assert all(src[0] in fixed | {schema.UTILITY, schema.UTILITY_NAIVE, schema.UTILITY_BANK, schema.CLIPPING,
-                                  schema.GUARANTEE, schema.RUN}
+                                  schema.GUARANTEE, schema.RUN, schema.TUNING}
                for src in views().sources.values())
     # the catalogue checks its own partners (tests/test_columns.py); the paper's columns are named apart
     named = {c for row in PAPER_ROWS.values() for c in row}
