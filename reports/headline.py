@@ -55,8 +55,9 @@ HEADLINE_HEAD = ("defense", "unit", "eps", "claim: run / step", "step eps_lb (ce
 
 
 def headline_cells(row: dict[str, Cell]) -> list[str]:
-    """One row of the headline table: the claim, both audits with their ceilings, the three attack
-    families with intervals and sample sizes, and utility against the constant-speed baseline."""
+    """One row of the headline table: the defense (with its tuned setting), the claim, both audits with
+    their ceilings, the three attack families with intervals and sample sizes, and utility against the
+    constant-speed baseline."""
     if row.get("diverged"):
         tail = [f"diverged: {row['diverged']}"] + [""] * 6
     else:
@@ -76,7 +77,8 @@ def headline_cells(row: dict[str, Cell]) -> list[str]:
     claim = "--" if row.get("eps_claimed") in (None, "inf") else (
         f"{_num(row.get('eps_claimed'), 3)} / {_num(row.get('eps_step_claimed'), 2)}")
     eps = "--" if row.get("eps_target") is None else f"{row['eps_target']:g}"
-    head = [f"`{row['defense']}`", str(row.get("privacy_unit") or "--"), eps, claim, _bound(row, "eps_lb_step"),
+    tuned = f" ({row['tuned']})" if row.get("tuned") else ""  # the setting public-data tuning chose, if any
+    head = [f"`{row['defense']}`{tuned}", str(row.get("privacy_unit") or "--"), eps, claim, _bound(row, "eps_lb_step"),
             str(row.get("verdict_step") or "--"), _bound(row, "eps_lb_onerun"), str(row.get("verdict_onerun") or "--")]
     return head + tail
 

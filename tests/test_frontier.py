@@ -47,3 +47,10 @@ def test_the_plot_has_both_panels_and_is_skipped_without_an_eps(tmp_path: Path) 
     assert w > 1.8 * h  # two panels side by side
     left, right = img[:, : w // 2], img[:, w // 2:]
     assert (left < 128).mean() > 0.01 and (right < 128).mean() > 0.01  # both panels drew ink
+
+
+def test_the_headline_row_names_the_tuned_setting() -> None:
+    from reports.headline import headline_cells
+    assert headline_cells({**row("dpsgd", 1.0, 9.0), "tuned": "lr=0.01, C=16"})[0] == "`dpsgd` (lr=0.01, C=16)"
+    assert headline_cells({**row("mine", 1.0, 9.0), "tuned": "untuned"})[0] == "`mine` (untuned)"
+    assert headline_cells(row("dpsgd", 1.0, 9.0))[0] == "`dpsgd`"  # --tune off: nothing added
