@@ -14,6 +14,7 @@ import time
 from typing import Any
 
 import numpy as np
+from scipy import stats
 
 from attacks.bank import Bank, Recipe, initial_target, train_bank
 from core import schema
@@ -167,6 +168,24 @@ def plan_measures(cfg: AuditConfig, target: TrainedModel, train_idx: np.ndarray,
             Measure(schema.RUN, "plan_units_per_step", target.plan.batch_size)]
 
 
+def sampling_measures(target: TrainedModel) -> list[Measure]:
+    """Whether the target trained as planned: the steps it ran against `plan.steps`, and the rate at
+    which its sampler drew each unit against `plan.sample_rate`, with the two-sided exact binomial
+    test of that rate where the draws are independent (Poisson sampling of windows or units; the
+    shuffled sampler's batches are fixed by construction: no test). Nothing for a model trained before
+    the history recorded them."""
+    h = target.history
+    if not h or any("steps" not in e for e in h):
+        return []
+    steps, drawn = sum(int(e["steps"]) for e in h), sum(int(e["sampled"]) for e in h)
+    trials = target.plan.dataset_size * steps
+    poisson = target.defense.unit_sampling() is not None or target.defense.sampler == "poisson"
+    p = float(stats.binomtest(drawn, trials, target.plan.sample_rate).pvalue) if poisson and trials else None
+    return [Measure(schema.RUN, "steps_run", float(steps)),
+            Measure(schema.RUN, "inclusion_rate", drawn / trials if trials else float("nan")),
+            Measure(schema.RUN, "inclusion_p", p)]
+
+
 def run_defense(cfg: AuditConfig, name: str, eps: float | None, seed: int, windows: WindowSet, *,
                 cache: Cache, backend: Backend = LOCAL) -> tuple[list[Row], dict[str, Any]]:
     """Train the bank under one (defense, eps) with run seed `seed`, measure utility, run the attacks.
@@ -222,6 +241,7 @@ def run_defense(cfg: AuditConfig, name: str, eps: float | None, seed: int, windo
     out += [Measure(schema.RUN, schema.phase_metric(p), v, "s") for p, v in phases.items()]
     out.append(Measure(schema.RUN, schema.phase_metric("target_training"), target.train_s, "s"))
     out += plan_measures(cfg, target, train_idx, len(splits.test))
+    out += sampling_measures(target)
     out += [Measure(schema.RUN, "final_train_loss", target.history[-1]["train_loss"]),
             Measure(schema.RUN, "final_val_loss", target.history[-1]["val_loss"]),
             Measure(schema.RUN, "models_from_cache", float(sum(m.from_cache for m in models))),

@@ -37,6 +37,7 @@ from reports.table import row_label
 
 FORMAT = 1
 Z_SEEDS = 3.0
+INCLUSION_P = 1e-3  # a sampling rate this unlikely under the plan (`inclusion_p`) fails the gate
 FAMILY_ALPHA = 0.05  # the gate's family-wise error rate over its audit verdicts
 P_OF_VERDICT = {"verdict_step": "p_step", "verdict_onerun": "p_onerun"}  # each verdict's p-value column
 Cell = float | str | None
@@ -131,6 +132,18 @@ def significant_violations(table: list[dict[str, Cell]], alpha: float = FAMILY_A
     return {key for (key, _, violated), rej in zip(tests, rejected, strict=True) if violated and rej}
 
 
+def plan_failures(row: dict[str, Cell]) -> list[str]:
+    """A training that did not run as its claim was accounted: other steps, or another sampling rate."""
+    out = []
+    steps, ran, p = row.get("steps"), row.get("steps_run"), row.get("inclusion_p")
+    if isinstance(steps, int | float) and isinstance(ran, int | float) and ran != steps:
+        out.append(f"the target's training ran {ran:.0f} of its {steps:.0f} planned steps (the claim counts them all)")
+    if isinstance(p, int | float) and p < INCLUSION_P:
+        out.append(f"the target's sampler drew units at rate {row.get('inclusion_rate')}, not the plan's q "
+                   f"(binomial p = {p:.2g}; the accountant assumes q)")
+    return out
+
+
 def check(table: list[dict[str, Cell]], baseline: dict[str, Any]) -> CheckResult:
     """Compare a run's table rows with a baseline; every failure is one readable line."""
     ours = {_key(r["defense"], r["eps_target"]): r for r in table}
@@ -158,6 +171,7 @@ def check(table: list[dict[str, Cell]], baseline: dict[str, Any]) -> CheckResult
             elif not falling and v > entry["value"] + entry["tolerance"]:
                 failures.append(f"{_label(key)}: {m} = {v:.4g} exceeds the baseline {entry['value']:.4g} "
                                 f"+ tolerance {entry['tolerance']:.4g} ({why})")
+        failures += [f"{_label(key)}: {f}" for f in plan_failures(row)]
         for vname in view.verdicts:
             now, before = row.get(vname), (base.get("verdicts") or {}).get(vname)
             if now != "violated" or (key, vname) not in kept:  # not violated, or not after Holm's correction

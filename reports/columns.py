@@ -311,6 +311,15 @@ CATALOGUE: tuple[Column, ...] = (
       description="the rows one training released, clipped or not, mean over the bank's models"),
     # -- the run --
     C(name="model", source=(RUN, "model"), kind="text", summary_at=360, description="the model variant and its size"),
+    C(name="steps", source=(RUN, "steps"), kind="count", spread=False,
+      description="the optimizer steps the target's plan calls for (and its claim is accounted over)"),
+    C(name="steps_run", source=(RUN, "steps_run"), kind="count", spread=False,
+      description="the steps the target's training ran; the gate fails a row where it differs from `steps`"),
+    C(name="inclusion_rate", source=(RUN, "inclusion_rate"), kind="number",
+      description="the rate at which the target's sampler drew each unit per step (the plan's q under Poisson)"),
+    C(name="inclusion_p", source=(RUN, "inclusion_p"), kind="number",
+      description="the exact binomial test of `inclusion_rate` against the plan's q (Poisson samplers); the gate "
+                  "fails a row below 0.001"),
     C(name="diverged", source=DIVERGED, kind="text", summary_at=370, status_at=130,
       description="empty unless a training of the row diverged: which model, at which epoch and step (section 11)"),
 )

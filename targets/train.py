@@ -88,7 +88,7 @@ class TrainedModel:
     model: ConvXformer
     defense: Defense
     plan: TrainingPlan
-    history: list[dict[str, float]]  # one entry per epoch: train_loss, val_loss, lr (+ clip_summary's keys)
+    history: list[dict[str, float]]  # per epoch: train_loss, val_loss, lr, steps, sampled (+ clip_summary's keys)
     early_state: dict[str, torch.Tensor]  # model weights after `early_checkpoint_epoch`
     early_defense_state: dict
     from_cache: bool
@@ -246,7 +246,7 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
         for epoch in range(train_cfg.epochs):
             model.train()
             perm = torch.randperm(total_n, generator=gen).numpy()
-            total, count = 0.0, 0
+            total, count, steps_run, sampled = 0.0, 0, 0, 0
             clip_rows: list[torch.Tensor] = []
             for step in range(steps_per_epoch):
                 groups = None
@@ -261,6 +261,7 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
                     else:
                         chosen = perm[step * plan.batch_size:(step + 1) * plan.batch_size]
                     picked, extra = train_idx[chosen[chosen < n]], chosen[chosen >= n] - n
+                steps_run, sampled = steps_run + 1, sampled + len(chosen)  # what the sampler drew (units or rows)
                 x, y = windows.batch(picked)
                 x, y = augment(x, y, train_cfg.augment, generator=gen)
                 drop_u = torch.rand(len(picked), model.n_drop, generator=gen)
@@ -280,7 +281,8 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
             val = mean_loss(model, windows, val_idx, batch=train_cfg.eval_batch) if len(val_idx) else train_loss
             sched.step(val)
             history.append({"epoch": epoch + 1, "train_loss": train_loss, "val_loss": val,
-                            "lr": opt.param_groups[0]["lr"], **clip_summary(clip_rows)})
+                            "lr": opt.param_groups[0]["lr"], "steps": steps_run, "sampled": sampled,
+                            **clip_summary(clip_rows)})
             progress.advance(note=f"train {train_loss:.3f} val {val:.3f}")
             log.info("%s epoch %d: train %.4f val %.4f", label, epoch + 1, train_loss, val)
             if epoch + 1 == train_cfg.early_checkpoint_epoch:
