@@ -20,6 +20,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from rich.console import Console
+from rich.text import Text
 from tqdm import tqdm
 
 from core.backends import BACKENDS, STATUS_LOGGER
@@ -28,6 +30,7 @@ from core.errors import ConfigError, InputError, TrainingDiverged
 from core.io import atomic_write_text
 from core.progress import PROGRESS_LOGGER, Tick
 from core.provenance import collect
+from core.results import Row, read_rows
 from core.tuning import tune_process
 from defenses import BUILTIN, DEFENSES
 from pipeline.config import ATTACK_FAMILIES, AuditConfig
@@ -45,7 +48,8 @@ from pipeline.run import (
 )
 from reports.check import CheckResult
 from reports.notes import read_provenance, write_provenance
-from reports.table import diverged_notes, status_line
+from reports.summary import summary, summary_line
+from reports.table import build_table, diverged_notes, row_label, status_line
 from targets.data.sources import check_source, load_recordings
 from targets.data.windows import build_windows
 
@@ -210,10 +214,20 @@ def _terminate(signum: int, frame: object) -> None:
     raise KeyboardInterrupt  # SIGTERM unwinds like Ctrl-C: worker pools are shut down, caches stay valid
 
 
+def _print(text: str) -> None:
+    """Print a summary, its verdicts in colour on a terminal (rich markup), plain when piped."""
+    if sys.stdout.isatty():
+        Console(highlight=False, soft_wrap=True).print(text, end="")
+    else:
+        print(Text.from_markup(text).plain, end="", flush=True)
+
+
 def report(md: str, out: Path, result: CheckResult | None, args: argparse.Namespace) -> int:
-    """Print the table and the gate's findings; the exit code (1 when the gate failed)."""
+    """Print the compact summary and the gate's findings; the exit code (1 when the gate failed). The
+    full table (every column, n and interval, the paper's rows) is table.md, not the terminal."""
     if not args.quiet:
-        print(md, end="")
+        _print(summary(build_table(read_rows(out / "results.jsonl")), colour=True))
+        print("full table (every column, its n and interval, the paper's rows): table.md, table.csv, table.tex")
         print(f"results in {out}")
     if result is None:
         return 0
@@ -224,6 +238,15 @@ def report(md: str, out: Path, result: CheckResult | None, args: argparse.Namesp
         return 1
     print(f"check passed against {args.check}: {result.compared} numbers within tolerance, no verdict regressed")
     return 0
+
+
+def job_done(rows: list[Row]) -> None:
+    """As each job finishes: a short 'done' line and its summary line; the full status line goes to the log."""
+    log.info("%s", status_line(rows))
+    (row,) = build_table(rows)
+    seed = min(r.seed for r in rows)
+    print(f"done {row_label(str(row['defense']), row['eps_target'])} (seed {seed})", flush=True)
+    _print(summary_line(row, colour=True) + "\n")
 
 
 def _argv(argv: list[str] | None) -> list[str]:
@@ -292,7 +315,7 @@ def main(argv: list[str] | None = None) -> int:
     start_run_dir(cfg, out)
     write_provenance(out, prov)
     try:
-        on_job = None if args.quiet else (lambda job_rows: print(status_line(job_rows), flush=True))
+        on_job = None if args.quiet else job_done
         rows, arrays = run_all(cfg, windows, cache=Cache(args.cache), on_job=on_job)
     except (InputError, TrainingDiverged) as exc:
         print(f"error: {exc}", file=sys.stderr)

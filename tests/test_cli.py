@@ -124,8 +124,10 @@ def test_smoke_run_writes_config_first_and_every_table(tmp_path: Path, capsys, n
     assert phases_shown[0] == f"bank: {cfg['bank']['n_models']} models" and phases_shown[1].startswith("bank done in")
     assert [p for p in phases_shown if p.endswith(" ...")] == [f"{f} ..." for f in cfg["run"]["attacks"]]
     assert not any("[none seed 0]" in x for x in captured.err.splitlines())  # a finished job runs no phase
-    assert [x.split(":")[0] for x in done] == ["done none (seed 0)", "done none (seed 1)"]
-    assert "privacy_unit none" in done[0] and "ate " in done[0]
+    assert done == ["done none (seed 0)", "done none (seed 1)"]
+    after = printed[printed.index(done[0]) + 1].split()  # the job's summary line follows its 'done' line
+    assert after[:3] == ["none", "--", "--"] and float(after[-1]) == pytest.approx(float(first[0]["ate"]), abs=0.01)
+    assert max(len(x) for x in printed if not x.startswith("results in")) <= 120  # every other line fits
     reused = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
     assert {(r["seed"], r["value"]) for r in reused if r["metric"] == "job_from_cache"} == {(0, 1.0), (1, 0.0)}
     n_models = cfg["bank"]["n_models"]
