@@ -115,6 +115,24 @@ def epsilon(
         ) from exc
 
 
+@functools.lru_cache(maxsize=256)
+def pld_epsilon(*, noise_multiplier: float, sample_rate: float, steps: int, delta: float) -> float:
+    """Epsilon at `delta` of the same Poisson-subsampled Gaussian composition under the privacy-loss-
+    distribution accountant (Google's dp-accounting, `PLDAccountant`; Koskela, Jalko, Honkela 2020;
+    Doroshenko et al. 2022), a tighter reading of the claim than RDP's conversion. Memoised: every
+    model of a bank builds the same defense."""
+    _check_sigma(noise_multiplier)
+    _check_common(delta=delta, sample_rate=sample_rate, steps=steps, accountant="rdp")
+    if noise_multiplier == 0:
+        return math.inf
+    from dp_accounting import dp_event, pld
+
+    event = dp_event.PoissonSampledDpEvent(float(sample_rate), dp_event.GaussianDpEvent(float(noise_multiplier)))
+    acc = pld.PLDAccountant()
+    acc.compose(dp_event.SelfComposedDpEvent(event, int(steps)))
+    return float(acc.get_epsilon(delta))
+
+
 def _gaussian_delta(eps: float, sigma: float) -> float:
     """delta(eps) of the Gaussian mechanism with sensitivity 1 and std sigma (Balle & Wang, Thm 8)."""
     a = 1.0 / (2.0 * sigma)

@@ -84,6 +84,8 @@ class Guarantee:
     accountant: str | None
     sampler: str
     note: str = ""
+    epsilon_pld: float | None = None  # the same composition under the PLD accountant, where one applies
+
 
     def __post_init__(self) -> None:
         # an infinite epsilon (e.g. sigma = 0, a diagnostic run) claims nothing, whichever defense
@@ -95,8 +97,13 @@ class Guarantee:
 
     @property
     def audited_epsilon(self) -> float | None:
-        """The epsilon an audit tests this claim against: None when there is no claim."""
-        return self.epsilon if self.kind != NO_GUARANTEE else None
+        """The epsilon an audit tests this claim against: the tighter of the configured accountant's
+        and the PLD accountant's readings of the same composition (both upper bounds on the true
+        epsilon, so the smaller is the claim the mechanism must meet); None when there is no claim."""
+        if self.kind == NO_GUARANTEE:
+            return None
+        readings = [e for e in (self.epsilon, self.epsilon_pld) if e is not None]
+        return min(readings) if readings else None
 
 
 def finite_step_claim(eps: float | None) -> float | None:

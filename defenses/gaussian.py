@@ -13,7 +13,7 @@ import torch
 from core.config import Config
 from core.errors import ConfigError
 from core.schema import CLAIMED, PROVEN
-from defenses.accounting import calibrate, gaussian_step_epsilon
+from defenses.accounting import calibrate, gaussian_step_epsilon, pld_epsilon
 from defenses.base import Defense, Grads, Guarantee, TrainingPlan, finite_step_claim, gaussian_draws
 
 SAMPLERS = ("poisson", "shuffle")
@@ -120,9 +120,11 @@ class PoissonGaussianDefense(Defense):
                 f"the {cfg.accountant} accountant assumes Poisson subsampling, but batches were drawn "
                 f"by {self.sampler!r} (fixed size); no tight analysis covers that"
             )
+        pld = pld_epsilon(noise_multiplier=self.sigma, sample_rate=self.plan.sample_rate, steps=self.plan.steps,
+                          delta=self.plan.delta) if self.sigma > 0 else None
         return Guarantee(
             kind=kind, epsilon=self.eps_accounted, delta=self.plan.delta, privacy_unit=self.plan.unit,
-            accountant=cfg.accountant, sampler=self.sampler, note="; ".join(notes),
+            accountant=cfg.accountant, sampler=self.sampler, note="; ".join(notes), epsilon_pld=pld,
         )
 
     def per_step_claim(self) -> float | None:

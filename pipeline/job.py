@@ -37,7 +37,7 @@ from targets.predict import predict
 from targets.train import TrainedModel
 
 status = logging.getLogger(STATUS_LOGGER)  # one line per phase (the CLI shows it)
-GUARANTEE_FIELDS = ("kind", "epsilon", "delta", "privacy_unit", "accountant", "sampler")
+GUARANTEE_FIELDS = ("kind", "epsilon", "epsilon_pld", "delta", "privacy_unit", "accountant", "sampler")
 
 
 def recipe_of(cfg: AuditConfig, name: str, eps: float | None, seed: int) -> Recipe:

@@ -140,6 +140,9 @@ CATALOGUE: tuple[Column, ...] = (
       description="what the claim protects: a window, a recording or a subject"),
     C(name="eps_claimed", source=(GUARANTEE, "epsilon"), kind="number", summary_at=40, spread=False,
       description="the whole run's claimed epsilon (`inf` where nothing is claimed); the one-run audit's yardstick"),
+    C(name="eps_claimed_pld", source=(GUARANTEE, "epsilon_pld"), kind="number", spread=False,
+      description="the same claim under the PLD accountant (dp-accounting); the one-run audit tests the tighter "
+                  "of the two readings"),
     C(name="eps_step_claimed", source=STEP_CLAIM, kind="number", summary_at=50, spread=False,
       description="the per-step claim: one step's mechanism, no subsampling; the step audit's yardstick"),
     # -- the audits (sections 3-5) --

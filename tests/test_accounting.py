@@ -1,6 +1,7 @@
 """Accounting: calibration and epsilon agree with Opacus; the analytic Gaussian per-step epsilon is tight."""
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -124,3 +125,23 @@ def test_bad_noise_multiplier_and_unreachable_budget() -> None:
         gaussian_step_epsilon(noise_multiplier=1.0, delta=0.0)
     with pytest.raises(ConfigError, match="cannot calibrate"):
         noise_multiplier(eps=1e-9, delta=DELTA, sample_rate=1.0, steps=10_000)
+
+
+@pytest.mark.parametrize(("sigma", "q", "steps"), [(1.0, 0.013, 1232), (0.8, 0.05, 200), (2.0, 0.01, 3000)])
+def test_the_pld_reading_agrees_with_opacus_prv_and_is_below_rdp(sigma: float, q: float, steps: int) -> None:
+    """Two implementations of (near-)exact accounting, Google's PLD and Opacus's PRV, agree; both sit
+    below the RDP conversion of the same composition."""
+    from defenses.accounting import pld_epsilon
+    pld = pld_epsilon(noise_multiplier=sigma, sample_rate=q, steps=steps, delta=DELTA)
+    prv = epsilon(noise_multiplier=sigma, sample_rate=q, steps=steps, delta=DELTA, accountant="prv")
+    rdp = epsilon(noise_multiplier=sigma, sample_rate=q, steps=steps, delta=DELTA, accountant="rdp")
+    assert pld == pytest.approx(prv, rel=0.05) and pld < rdp
+
+
+def test_the_audited_claim_is_the_tighter_reading() -> None:
+    from defenses.base import Guarantee
+    g = Guarantee(kind="(eps,delta)-DP", epsilon=1.0, delta=1e-5, privacy_unit="window", accountant="rdp",
+                  sampler="poisson", epsilon_pld=0.84)
+    assert g.audited_epsilon == 0.84
+    assert dataclasses.replace(g, epsilon_pld=None).audited_epsilon == 1.0
+    assert dataclasses.replace(g, kind="none").audited_epsilon is None
