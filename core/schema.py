@@ -64,6 +64,7 @@ ARRAY_ROC = "roc"  # {(attack, level): (fpr, tpr)}
 ARRAY_GIA = "gia_example"  # {"x_hat": (6, T), "x": (6, T)}
 ARRAY_TRAJECTORY = "trajectory"  # a held-out recording: truth, prediction, naive
 ARRAY_TRA = "tra_example"  # a recovered segment with its gaps
+ARRAY_MIA_SCORES = "mia_scores"  # per (target, recording): member flag, subject, every attack's score
 
 # the guarantee kinds a defense reports (defenses/base.py, Guarantee.kind)
 PROVEN = "(eps,delta)-DP"  # a proven claim

@@ -29,7 +29,8 @@ from core.results import Row, read_rows, write_rows
 from defenses import BUILTIN
 from pipeline.config import AuditConfig, from_dict, gate_digest, jobs, load_profile, migrate_saved, run_digest
 from pipeline.job import job_splits, run_job
-from reports.check import CheckResult, check, make_baseline, read_baseline, write_baseline
+from reports.check import CheckResult
+from reports.exposure import check, make_baseline, read_baseline, write_baseline, write_exposure
 from reports.plots import write_plots
 from reports.table import build_table, write_tables
 from targets.data.windows import WindowSet
@@ -243,6 +244,7 @@ def finish(rows: list[Row], arrays: Arrays, out: Path, cfg: AuditConfig, *, writ
     """Tables, plots, the baseline and the gate, shared by a run and --report-only: (Markdown, check)."""
     md = write_tables(rows, out)
     write_plots(rows, arrays, out)
+    write_exposure(arrays, out)
     table = build_table(rows)
     if write_baseline_to is not None:
         write_baseline(write_baseline_to, make_baseline(table, profile=cfg.profile, config_digest=gate_digest(cfg)))

@@ -42,7 +42,8 @@ def test_golden_results_give_exactly_the_expected_csv_latex_and_markdown() -> No
 def test_csv_has_the_design_columns_in_order_and_fractions_in_unit_interval() -> None:
     lines = to_csv(build_table(golden_rows())).splitlines()
     header = lines[0].split(",")
-    required = ["defense", "eps_target", "delta", "guarantee", "privacy_unit", "eps_claimed", "eps_claimed_pld", "eps_step_claimed",
+    required = ["defense", "eps_target", "delta", "guarantee", "privacy_unit", "eps_claimed", "eps_claimed_pld",
+                "eps_step_claimed",
                 "eps_lb_onerun", "eps_lb_onerun_max", "eps_lb_step", "eps_lb_step_max", "eps_lb_step_gdp",
                 "p_step", "power_step", "power_onerun", "p_onerun",
                 "verdict_onerun", "verdict_step", "mia_attack", "mia_success", "mia_success_lo", "mia_success_hi",

@@ -109,6 +109,9 @@ class MiaResult:
     rule: str
     selection: dict[str, float]
     aggregation: dict[str, str] = dataclasses.field(default_factory=dict)
+    # attack -> per scored target: (target, recordings (U,), member labels (U,), recording scores (U,))
+    per_recording: dict[str, list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]] = dataclasses.field(
+        default_factory=dict)
 
     def headline(self) -> dict[str, float]:
         return self.numbers[(self.best, "pooled", self.level)]
@@ -133,6 +136,7 @@ def run_mia(bank: BankSignals, cfg: MiaRunConfig, *, seed: int) -> MiaResult:
     roc: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
     selection: dict[str, float] = {}
     aggregation: dict[str, str] = {}
+    per_recording: dict[str, list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]] = {}
     spare = list(range(len(targets), m))  # models whose scores are not in the pooled numbers
     for name in cfg.attacks:
         attack = cfg.attack(name)
@@ -150,6 +154,8 @@ def run_mia(bank: BankSignals, cfg: MiaRunConfig, *, seed: int) -> MiaResult:
         except ValueError as exc:  # too few shadow models on one side of some example
             raise ConfigError(f"MIA attack {name!r} cannot run on {m} models ({exc}); raise --shadows") from exc
         if "recording" in pooled:
+            per_recording[name] = [(t, s["recording"].units, s["recording"].labels, s["recording"].scores)
+                                   for t, s in zip(targets, per_target, strict=True)]
             chosen = pooled["recording"]["aggregations"]
             aggregation[name] = ", ".join(f"{h} x {chosen.count(h)}" for h in dict.fromkeys(chosen))
         for level in LEVELS:
@@ -163,7 +169,28 @@ def run_mia(bank: BankSignals, cfg: MiaRunConfig, *, seed: int) -> MiaResult:
         rule = (f"highest {cfg.headline_level} AUC on models {pick} playing target (not scored)" if spare else
                 f"highest {cfg.headline_level} AUC on model 0's threshold pseudo-targets {pick}, which are "
                 "also scored leave-one-out targets: the bank has no spare model")
-    return MiaResult(numbers, roc, best, cfg.headline_level, rule, selection, aggregation)
+    return MiaResult(numbers, roc, best, cfg.headline_level, rule, selection, aggregation, per_recording)
+
+
+def recording_scores(result: MiaResult, subjects: list[str]) -> dict:
+    """The per-(target, recording) scores of every attack, aligned on the headline attack's rows:
+    what `mia_scores.csv` holds (reports/exposure.py). Empty without a recording level."""
+    if result.best not in result.per_recording:
+        return {}
+    rows = [(t, int(r), bool(m)) for t, units, labels, _ in result.per_recording[result.best]
+            for r, m in zip(units, labels, strict=True)]
+    index = {(t, r): i for i, (t, r, _) in enumerate(rows)}
+    scores = {}
+    for name, per_target in result.per_recording.items():
+        col = np.full(len(rows), np.nan)
+        for t, units, _, s in per_target:
+            for r, v in zip(units, s, strict=True):
+                if (t, int(r)) in index:
+                    col[index[(t, int(r))]] = v
+        scores[name] = col
+    return {"target": np.array([t for t, _, _ in rows]), "recording": np.array([r for _, r, _ in rows]),
+            "member": np.array([m for _, _, m in rows]), "subject": [subjects[r] for _, r, _ in rows],
+            "scores": scores, "headline": result.best}
 
 
 def run_family(bank: Bank, cfg: MiaRunConfig) -> FamilyResult:
@@ -186,4 +213,6 @@ def run_family(bank: Bank, cfg: MiaRunConfig) -> FamilyResult:
     mem = memorisation(signals.loss, signals.keep, signals.groups, target=0, n_boot=cfg.n_boot,
                        rng=np_rng(bank.recipe.seed, "mia", "memorisation"))
     out += [Measure(schema.MEMORISATION, k, v) for k, v in mem.items()]
-    return FamilyResult(out, {schema.ARRAY_ROC: result.roc})
+    exposure = recording_scores(result, [rec.subject for rec in bank.windows.recordings])
+    arrays = {schema.ARRAY_ROC: result.roc, **({schema.ARRAY_MIA_SCORES: exposure} if exposure else {})}
+    return FamilyResult(out, arrays)
