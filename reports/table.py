@@ -127,9 +127,28 @@ def markdown_table(head: list[str] | tuple[str, ...], body: list[list[str]]) -> 
     return "\n".join(lines + ["| " + " | ".join(cells) + " |" for cells in body]) + "\n"
 
 
+def paper_rows(table: list[dict[str, Cell]]) -> list[list[str]]:
+    """The paper's published rows for the defenses of `table` (at the paper's eps), once each, as
+    cells of `PAPER_COLS` in summary order."""
+    cols = [c for c in views().summary if c in PAPER_COLS]
+    seen = dict.fromkeys(str(r["defense"]) for r in table if r["eps_target"] in (PAPER_EPS, None))
+    return [[PAPER_LABELS[d]] + [_fmt(PAPER_ROWS[d].get(c), c, percent=True) for c in cols]
+            for d in seen if d in PAPER_ROWS]
+
+
 def to_markdown(table: list[dict[str, Cell]]) -> str:
+    """Our rows, then the paper's published rows in a small table of their own (table.tex keeps them
+    interleaved, in italics, as a paper's table would)."""
     v = views()
-    return markdown_table([c + (" (%)" if c in v.fractions else "") for c in v.summary], _summary_rows(table))
+    ours = markdown_table([c + (" (%)" if c in v.fractions else "") for c in v.summary],
+                          [[_cell(row, c) for c in v.summary] for row in table])
+    paper = paper_rows(table)
+    if not paper:
+        return ours
+    cols = [c for c in v.summary if c in PAPER_COLS]
+    head = ["published in the paper (its settings, not re-run)"] + [c + (" (%)" if c in v.fractions else "")
+                                                                    for c in cols]
+    return ours + "\n" + markdown_table(head, paper)
 
 
 def _tex_escape(s: str) -> str:
