@@ -29,8 +29,8 @@ from core.results import Row, read_rows, write_rows
 from defenses import BUILTIN
 from pipeline.config import AuditConfig, from_dict, gate_digest, jobs, load_profile, migrate_saved, run_digest
 from pipeline.job import job_splits, run_job
-from reports.check import CheckResult
-from reports.exposure import check, make_baseline, read_baseline, write_baseline, write_exposure
+from reports.check import CheckResult, check, make_baseline, read_baseline, write_baseline
+from reports.exposure import write_exposure
 from reports.plots import write_plots
 from reports.table import build_table, write_tables
 from targets.data.windows import WindowSet
