@@ -143,22 +143,25 @@ def test_every_kept_folder_has_provenance_and_is_rendered() -> None:
 
 def test_the_index_lists_a_folder_of_older_settings_as_such(tmp_path: Path) -> None:
     repo = _copy_repo_texts(tmp_path)
-    folder = repo / "results" / "default-eps1" / "dpsgd"
-    line = next(x for x in (repo / "results" / "README.md").read_text().splitlines() if "`default-eps1/dpsgd`" in x)
-    assert "| current |" in line  # the README's kept rows are today's settings
+    folder = repo / "results" / "default-eps1" / "gani"
+    before = (repo / "results" / "README.md").read_text().splitlines()
+    line = next(x for x in before if "`default-eps1/gani`" in x)
+    assert "| current |" in line  # a kept row of today's settings (README command 1 on a fresh clone)
+    stale = {x.split("`default-eps1/")[1].split("`")[0] for x in before
+             if "`default-eps1/" in x and "| current |" not in x}  # already older: they stay marked
     cfg = json.loads((folder / "config.json").read_text())
     cfg["train"]["epochs"] += 1
     (folder / "config.json").write_text(json.dumps(cfg))
     (repo / "results" / "default-eps1" / "none" / "provenance.json").unlink()
     texts = render_all(repo, run_audit.resolve_command)
     index = texts[repo / "results" / "README.md"]
-    line = next(x for x in index.splitlines() if "`default-eps1/dpsgd`" in x)
+    line = next(x for x in index.splitlines() if "`default-eps1/gani`" in x)
     assert "older settings: 1 differ (`train.epochs`)" in line
     line = next(x for x in index.splitlines() if "`default-eps1/none`" in x)
     assert "not comparable (its command was not recorded)" in line
     readme = texts[repo / "README.md"]
-    marked = [x for x in readme.splitlines() if x.startswith("| `")and "†" in x]
-    assert [x.split("|")[1].strip() for x in marked] == ["`none` †", "`dpsgd` †"]
+    marked = {x.split("|")[1].strip() for x in readme.splitlines() if x.startswith("| `") and "†" in x}
+    assert marked == {f"`{d}` †" for d in {"none", "gani"} | stale}
 
 
 def test_a_merge_records_its_sources_and_may_not_overwrite_one(tmp_path: Path) -> None:
