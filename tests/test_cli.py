@@ -13,7 +13,7 @@ from light import LIGHT_GIA
 
 import run_audit
 from attacks.audit.bounds import VERDICTS
-from core.schema import CLIPPING, TRA
+from core.schema import CLIPPING, RUN, TRA, TUNING
 from defenses import DEFENSES, TrainingPlan
 from reports.columns import views
 
@@ -100,10 +100,13 @@ def test_smoke_run_writes_config_first_and_every_table(tmp_path: Path, capsys, n
     assert adv == pytest.approx(numbers[(TRA, "advantage")], abs=1e-6)  # the table shows that number
     # every column's (component, metric) is produced under the schema's spelling (a producer that drifted
     # from core/schema.py would leave its column empty); only `diverged` is absent from a run that trained,
-    # and the clipping columns from a defense that clips nothing (tests/test_clipping.py has them filled)
+    # the clipping columns from a defense that clips nothing (tests/test_clipping.py has them filled), and
+    # the tuning columns from a run with --tune off (tests/test_tune.py has them filled)
     sources = views().sources
     clipping = {col for col, src in sources.items() if src[0] == CLIPPING}
-    assert clipping and {col for col, src in sources.items() if src not in numbers} == {"diverged"} | clipping
+    tuning = {col for col, src in sources.items() if src[0] == TUNING or src == (RUN, "time_tune_s")}
+    assert clipping and tuning
+    assert {col for col, src in sources.items() if src not in numbers} == {"diverged"} | clipping | tuning
     phases = {m: v for (c, m), v in numbers.items() if c == "run" and m.startswith("time_")}
     assert set(phases) == {f"time_{p}_s" for p in ("bank", "utility", "mia", "gia", "tra", "audit",
                                                    "target_training")}
