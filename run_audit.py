@@ -30,7 +30,7 @@ from core.errors import ConfigError, InputError, TrainingDiverged
 from core.io import atomic_write_text
 from core.progress import PROGRESS_LOGGER, Tick
 from core.provenance import collect
-from core.results import Row, read_rows
+from core.results import Row
 from core.tuning import tune_process
 from defenses import BUILTIN, DEFENSES
 from pipeline.config import ATTACK_FAMILIES, AuditConfig
@@ -222,11 +222,11 @@ def _print(text: str) -> None:
         print(Text.from_markup(text).plain, end="", flush=True)
 
 
-def report(md: str, out: Path, result: CheckResult | None, args: argparse.Namespace) -> int:
+def report(rows: list[Row], out: Path, result: CheckResult | None, args: argparse.Namespace) -> int:
     """Print the compact summary and the gate's findings; the exit code (1 when the gate failed). The
     full table (every column, n and interval, the paper's rows) is table.md, not the terminal."""
     if not args.quiet:
-        _print(summary(build_table(read_rows(out / "results.jsonl")), colour=True))
+        _print(summary(build_table(rows), colour=True))
         print("full table (every column, its n and interval, the paper's rows): table.md, table.csv, table.tex")
         print(f"results in {out}")
     if result is None:
@@ -299,8 +299,8 @@ def main(argv: list[str] | None = None) -> int:
                 start_run_dir(cfg, out)
                 write_provenance(out, prov)
                 write_results(out, rows, arrays)
-            md, result = finish(rows, arrays, out, cfg, write_baseline_to=args.write_baseline, baseline=baseline)
-            return report(md, out, result, args)
+            _, result = finish(rows, arrays, out, cfg, write_baseline_to=args.write_baseline, baseline=baseline)
+            return report(rows, out, result, args)
         cfg = load_config(args)
         baseline = load_baseline(args.check, cfg)
         check_source(cfg.data)

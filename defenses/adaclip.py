@@ -44,7 +44,7 @@ import torch
 from core.config import Config, require
 from core.errors import ConfigError
 from defenses.accounting import require_accounting
-from defenses.base import CLIP_NORM, LEARNING_RATE, Grads, TrainingPlan, gaussian_draws
+from defenses.base import Grads, TrainingPlan, gaussian_draws
 from defenses.gaussian import (
     SAMPLERS,
     PoissonGaussianDefense,
@@ -54,6 +54,7 @@ from defenses.gaussian import (
     per_sample_batch,
     weighted_sum,
 )
+from defenses.tunable import CLIP_NORM, LEARNING_RATE
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

@@ -20,8 +20,9 @@ import dataclasses
 import torch
 
 from core.config import require
-from defenses.base import LEARNING_RATE, Grads
+from defenses.base import Grads
 from defenses.lowrank import RANK, LowRankConfig, LowRankDefense, uniform_weights
+from defenses.tunable import LEARNING_RATE
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

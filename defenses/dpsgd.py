@@ -23,8 +23,8 @@ import dataclasses
 
 from core.config import Config, require
 from defenses.accounting import require_accounting
-from defenses.base import CLIP_NORM, LEARNING_RATE
 from defenses.gaussian import SAMPLERS, ClippedGaussianDefense
+from defenses.tunable import CLIP_NORM, LEARNING_RATE
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

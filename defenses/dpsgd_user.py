@@ -32,8 +32,9 @@ import dataclasses
 
 from core.config import Config, require
 from defenses.accounting import require_accounting
-from defenses.base import CLIP_NORM, LEARNING_RATE, UnitSampling
+from defenses.base import UnitSampling
 from defenses.gaussian import ClippedGaussianDefense
+from defenses.tunable import CLIP_NORM, LEARNING_RATE
 
 UNIT_KINDS = ("recording", "subject")
 

@@ -34,8 +34,9 @@ import torch
 
 from core.config import require
 from core.errors import ConfigError
-from defenses.base import LEARNING_RATE, Grads, TrainingPlan, Tunable
+from defenses.base import Grads, TrainingPlan
 from defenses.lowrank import RANK, LowRankConfig, LowRankDefense, normalized_weights
+from defenses.tunable import LEARNING_RATE, Tunable
 
 NORMS = ("tensor", "sequential", "global")
 WEIGHTS_FROM = ("raw", "clipped")

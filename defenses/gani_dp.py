@@ -31,7 +31,7 @@ import torch
 
 from core.config import Config, require
 from defenses.accounting import require_accounting
-from defenses.base import CLIP_NORM, LEARNING_RATE, Grads, matrix_shape
+from defenses.base import Grads, matrix_shape
 from defenses.gaussian import (
     SAMPLERS,
     ClippedGaussianDefense,
@@ -41,6 +41,7 @@ from defenses.gaussian import (
     per_sample_norms,
 )
 from defenses.lowrank import RANK, SVD_METHODS, truncated_svd
+from defenses.tunable import CLIP_NORM, LEARNING_RATE
 
 _DRAW_ELEMENTS = 1 << 22  # entries per chunk of stacked draws in release_samples (bounds memory)
 

@@ -44,11 +44,11 @@ from defenses.base import (
     Grads,
     Guarantee,
     TrainingPlan,
-    Tunable,
     finite_step_claim,
     gaussian_draws,
     matrix_shape,
 )
+from defenses.tunable import Tunable
 
 NOISE_SHAPES = ("full", "diagonal")
 XI_SCALES = ("std", "variance")

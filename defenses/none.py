@@ -13,7 +13,8 @@ import torch
 
 from core.config import Config
 from core.schema import NO_GUARANTEE
-from defenses.base import LEARNING_RATE, Defense, Grads, Guarantee
+from defenses.base import Defense, Grads, Guarantee
+from defenses.tunable import LEARNING_RATE
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

@@ -39,7 +39,8 @@ from core.config import Config, require
 from core.errors import ConfigError, InputError, TrainingDiverged
 from core.seeds import derive, np_rng
 from defenses import DefenseSpec
-from defenses.base import Defense, Tunable
+from defenses.base import Defense
+from defenses.tunable import Tunable
 from targets.data.sources import mean_speed
 from targets.data.splits import Splits
 from targets.data.windows import WindowSet

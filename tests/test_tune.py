@@ -16,8 +16,8 @@ import pipeline.tune as tune_mod
 import run_audit
 from core.cache import Cache
 from defenses import DEFENSES
-from defenses.base import Tunable
 from defenses.none import NoDefense
+from defenses.tunable import Tunable
 from pipeline.config import AuditConfig
 from pipeline.job import job_splits, tune_job, tuned_config
 from pipeline.run import build_config

@@ -107,8 +107,11 @@ def choose_threshold(s: np.ndarray, y: np.ndarray, *, delta: float, alpha: float
     return float(t[i]), float(eps[i])
 
 
+POWER_NEEDED = 0.8  # the conventional power of a planned test (attacks/audit/power.py)
+
+
 def verdict(eps_lb: float, eps_claimed: float | None, ceiling: float, *, power: float | None,
-            power_needed: float = 0.8) -> str:
+            power_needed: float = POWER_NEEDED) -> str:
     """The audit's word on a claim (docs/audits.md section 6), from the assumption-free bound only:
     'violated' (eps_LB > claim: the claim is false), 'inconclusive' (eps_LB = 0, the ceiling of this
     sample size is below the claim, or the audit's power against the claim at twice its epsilon

@@ -26,10 +26,10 @@ import numpy as np
 from scipy import optimize
 from scipy.stats import norm
 
-from attacks.audit.bounds import choose_threshold, eps_lb_from_rates
+from attacks.audit.bounds import POWER_NEEDED, choose_threshold, eps_lb_from_rates
 from attacks.audit.one_run import best_one_run_guesses
 
-POWER_NEEDED = 0.8
+__all__ = ["POWER_NEEDED", "gdp_mu_at", "one_run_power", "step_power"]
 FACTOR = 2.0  # the claim is simulated false by this factor
 
 
