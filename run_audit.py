@@ -325,10 +325,10 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 130
     write_results(out, rows, arrays)
-    md, result = finish(rows, arrays, out, cfg, write_baseline_to=args.write_baseline, baseline=baseline)
+    _, result = finish(rows, arrays, out, cfg, write_baseline_to=args.write_baseline, baseline=baseline)
     for line in diverged_notes(rows):  # a result, not an error: the run goes on and exits 0
         print(f"note: {line}", file=sys.stderr)
-    return report(md, out, result, args)
+    return report(rows, out, result, args)
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ from light import LIGHT_GIA
 
 import run_audit
 from attacks.audit.bounds import VERDICTS
+from core.results import read_rows
 from core.schema import CLIPPING, RUN, TRA, TUNING
 from defenses import DEFENSES, TrainingPlan
 from reports.columns import views
@@ -69,6 +70,28 @@ def test_malformed_ronin_file_exits_2(tmp_path: Path, capsys) -> None:
     err = capsys.readouterr().err
     assert code == 2 and "a009_1" in err and "game_rv" in err
     assert not out.exists()
+
+
+def test_a_finished_run_prints_its_summary_and_where_its_results_are(tmp_path: Path, capsys, monkeypatch) -> None:
+    """The training path's reporting, without the training: run_all stands in with the golden rows of
+    `none`, so the fast tier runs what happens after the jobs (results, tables, the printed summary)."""
+    golden = [r for r in read_rows(Path(__file__).parent / "golden" / "results.jsonl") if r.defense == "none"]
+    assert golden
+
+    def finished(cfg, windows, *, cache, on_job=None):
+        if on_job is not None:
+            on_job(golden)
+        return golden, {}
+
+    monkeypatch.setattr(run_audit, "run_all", finished)
+    out = tmp_path / "run"
+    assert run_audit.main(["--profile", "smoke", "--out", str(out), "--cache", str(tmp_path / "cache"),
+                           "--defense", "none"]) == 0
+    printed = capsys.readouterr().out
+    assert "done none (seed 0)" in printed  # the job callback ran, then the final summary
+    assert f"results in {out}" in printed and "full table" in printed
+    assert read_rows(out / "results.jsonl") == golden
+    assert {"table.csv", "table.md", "table.tex"} <= {p.name for p in out.iterdir()}
 
 
 @pytest.mark.slow
