@@ -71,6 +71,7 @@ def test_a_resumed_bank_retrains_the_missing_model_exactly(setup, tmp_path: Path
         assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+@pytest.mark.slow  # over 10 s: the fast tier stays under 5 minutes on 2 cores
 def test_signals_are_each_models_loss_on_each_pool_window(setup, tmp_path: Path) -> None:
     windows, splits, recipe, val = setup
     cache = Cache(tmp_path)

@@ -145,6 +145,7 @@ def test_the_gia_headline_follows_declared_capabilities_not_names(file: str, nam
     assert ("adaptive" in cfg.attacks_for(release_kind(defense))) == (headline == "adaptive")
 
 
+@pytest.mark.slow  # over 10 s: the fast tier stays under 5 minutes on 2 cores
 def test_a_low_rank_plugin_is_attacked_with_the_low_rank_headline_end_to_end(tmp_path: Path) -> None:
     code, out = smoke(tmp_path, "--plugin", str(PLUGINS / "low_rank.py"), "--defense", "truncate",
                       "--attacks", "gia", "--shadows", "2", *LIGHT_GIA,

@@ -17,6 +17,7 @@ def test_the_gdp_mu_at_a_gaussian_mechanisms_tight_eps_is_one_over_its_sigma(sig
     assert gdp_mu_at(eps, 1e-5) == pytest.approx(1.0 / sigma, rel=1e-6)
 
 
+@pytest.mark.slow  # over 10 s: the fast tier stays under 5 minutes on 2 cores
 def test_binomial_evaluation_counts_give_the_power_of_counting_every_draw() -> None:
     claim, delta, n = 1.0, 1e-5, 20_000
     fast = step_power(claim=claim, delta=delta, n_pilot=n, n_neg=n, n_pos=n, alpha=0.05, sims=200, seed=1)

@@ -117,6 +117,7 @@ def test_canary_is_least_used_row_and_column():
     assert (param, row, col) == ("w", 31, 15)
 
 
+@pytest.mark.slow  # over 10 s: the fast tier stays under 5 minutes on 2 cores
 def test_dpsgd_bounds_sit_below_the_claim_and_the_gdp_bound_is_tight():
     # sigma 1.2 gives the per-step claim of the `default` profile (about 3.5); 10^6 draws take < 1 s
     cfg = StepAuditConfig(n_trials=1_000_000, pilot_trials=100_000)
@@ -140,6 +141,7 @@ def test_more_noise_smaller_bound():
     assert eps[0] > eps[1] > eps[2] >= 0
 
 
+@pytest.mark.slow  # over 10 s: the fast tier stays under 5 minutes on 2 cores
 def test_adaclip_with_its_own_canary_is_audited_like_dpsgd():
     cfg = StepAuditConfig(n_trials=400_000, pilot_trials=40_000)
     ada = warm(make("adaclip"), steps=6)

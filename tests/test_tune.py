@@ -123,6 +123,7 @@ def test_tuning_reads_no_member_and_no_test_recording(tmp_path: Path) -> None:
     assert not set(read) & set(windows.windows_of(private)) and len(read) > 0
 
 
+@pytest.mark.slow  # over 10 s: the fast tier stays under 5 minutes on 2 cores
 def test_the_chosen_setting_is_the_lowest_validation_ate_and_runs_the_job(tmp_path: Path) -> None:
     cfg = smoke_config(trials=4, space={"dpsgd": {"max_grad_norm": [0.01, 100.0], "train.lr": [0.003, 0.03]}})
     tuned = tune_job(cfg, "dpsgd", 1.0, 0, smoke_windows(cfg), cache=Cache(tmp_path))
