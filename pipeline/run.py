@@ -31,6 +31,7 @@ from pipeline.config import AuditConfig, from_dict, gate_digest, jobs, load_prof
 from pipeline.job import job_splits, run_job
 from reports.check import CheckResult, check, make_baseline, read_baseline, write_baseline
 from reports.exposure import write_exposure
+from reports.html import write_report
 from reports.plots import write_plots
 from reports.table import build_table, write_tables
 from targets.data.windows import WindowSet
@@ -241,10 +242,12 @@ def load_baseline(path: Path | None, cfg: AuditConfig) -> dict[str, Any] | None:
 
 def finish(rows: list[Row], arrays: Arrays, out: Path, cfg: AuditConfig, *, write_baseline_to: Path | None,
            baseline: dict[str, Any] | None) -> tuple[str, CheckResult | None]:
-    """Tables, plots, the baseline and the gate, shared by a run and --report-only: (Markdown, check)."""
+    """Tables, plots, exposure, report.html, the baseline and the gate, shared by a run and --report-only:
+    (Markdown, check)."""
     md = write_tables(rows, out)
     write_plots(rows, arrays, out)
     write_exposure(arrays, out)
+    write_report(rows, arrays, out)  # last: it embeds the plots just drawn
     table = build_table(rows)
     if write_baseline_to is not None:
         write_baseline(write_baseline_to, make_baseline(table, profile=cfg.profile, config_digest=gate_digest(cfg)))

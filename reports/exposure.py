@@ -12,6 +12,7 @@ count. The rule reads the labels, as any evaluation does; it chooses nothing tha
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 from pathlib import Path
 from typing import Any
@@ -68,11 +69,24 @@ def exposed(s: dict[str, Any], fpr: float = FPR) -> tuple[float, np.ndarray]:
     return thr, member & (head > thr)
 
 
-def exposure_md(arrays: dict[tuple[str, float | None], dict[str, Any]]) -> str:
-    """Per row: the rule, the most member-like members, and the subjects ranked by their exposed share."""
-    parts = [f"# Per-recording exposure\n\nRule: a member recording is exposed when the headline attack scores it "
-             f"above the threshold that {FPR:.0%} of the row's non-member scores exceed (pooled over its targets). "
-             f"Scores of every attack: mia_scores.csv.\n"]
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Exposure:
+    """One row's exposure under the rule above: the headline attack, its threshold, the counts, the
+    most member-like member recordings and the subjects ranked by their exposed share."""
+
+    label: str
+    attack: str
+    threshold: float
+    n_exposed: int
+    n_members: int
+    n_nonmembers: int
+    recordings: tuple[tuple[int, int, str, float, bool], ...]  # (target, recording, subject, score, exposed)
+    subjects: tuple[tuple[str, int, int], ...]  # (subject, exposed member scores, member scores)
+
+
+def exposures(arrays: dict[tuple[str, float | None], dict[str, Any]], top: int = TOP) -> list[Exposure]:
+    """Every row with per-recording scores, in the arrays' order."""
+    out = []
     for (defense, eps), arr in arrays.items():
         if ARRAY_MIA_SCORES not in arr:
             continue
@@ -80,19 +94,34 @@ def exposure_md(arrays: dict[tuple[str, float | None], dict[str, Any]]) -> str:
         head = np.asarray(s["scores"][s["headline"]], dtype=float)
         member = np.asarray(s["member"], dtype=bool)
         thr, hit = exposed(s)
-        label = defense if eps is None else f"{defense} eps={eps:g}"
-        lines = [f"\n## {label} ({s['headline']}; threshold {thr:.4g}; {int(hit.sum())} of {int(member.sum())} "
-                 f"member scores exposed, {int((~member).sum())} non-member scores)\n",
-                 "| target | recording | subject | score | exposed |", "|---|---|---|---|---|"]
-        top = [i for i in np.argsort(-head, kind="stable") if member[i]][:TOP]
-        lines += [f"| {int(s['target'][i])} | {int(s['recording'][i])} | {s['subject'][i]} | {head[i]:.4g} | "
-                  f"{'yes' if hit[i] else 'no'} |" for i in top]
+        order = [i for i in np.argsort(-head, kind="stable") if member[i]][:top]
         subjects = sorted({s["subject"][i] for i in range(len(head)) if member[i]})
-        share = {u: (sum(hit[i] for i in range(len(head)) if member[i] and s["subject"][i] == u),
+        share = {u: (int(sum(hit[i] for i in range(len(head)) if member[i] and s["subject"][i] == u)),
                      sum(1 for i in range(len(head)) if member[i] and s["subject"][i] == u)) for u in subjects}
-        ranked = sorted(subjects, key=lambda u: (-share[u][0] / share[u][1], u))[:TOP]
+        ranked = sorted(subjects, key=lambda u: (-share[u][0] / share[u][1], u))[:top]
+        out.append(Exposure(
+            label=defense if eps is None else f"{defense} eps={eps:g}", attack=str(s["headline"]), threshold=thr,
+            n_exposed=int(hit.sum()), n_members=int(member.sum()), n_nonmembers=int((~member).sum()),
+            recordings=tuple((int(s["target"][i]), int(s["recording"][i]), str(s["subject"][i]), float(head[i]),
+                              bool(hit[i])) for i in order),
+            subjects=tuple((u, *share[u]) for u in ranked)))
+    return out
+
+
+RULE = (f"a member recording is exposed when the headline attack scores it above the threshold that {FPR:.0%} "
+        "of the row's non-member scores exceed (pooled over its targets)")
+
+
+def exposure_md(arrays: dict[tuple[str, float | None], dict[str, Any]]) -> str:
+    """Per row: the rule, the most member-like members, and the subjects ranked by their exposed share."""
+    parts = [f"# Per-recording exposure\n\nRule: {RULE}. Scores of every attack: mia_scores.csv.\n"]
+    for e in exposures(arrays):
+        lines = [f"\n## {e.label} ({e.attack}; threshold {e.threshold:.4g}; {e.n_exposed} of {e.n_members} "
+                 f"member scores exposed, {e.n_nonmembers} non-member scores)\n",
+                 "| target | recording | subject | score | exposed |", "|---|---|---|---|---|"]
+        lines += [f"| {t} | {r} | {u} | {v:.4g} | {'yes' if x else 'no'} |" for t, r, u, v, x in e.recordings]
         lines += ["", "| subject | exposed member scores |", "|---|---|"]
-        lines += [f"| {u} | {share[u][0]} of {share[u][1]} |" for u in ranked]
+        lines += [f"| {u} | {k} of {n} |" for u, k, n in e.subjects]
         parts.append("\n".join(lines) + "\n")
     return "".join(parts)
 

@@ -83,7 +83,7 @@ def _provenance_lines(folder: KeptFolder) -> list[str]:
     return out
 
 
-def _job_caveats(rows: list[Row]) -> list[str]:
+def job_caveats(rows: list[Row]) -> list[str]:
     """What the run itself recorded that a reader must know: per job, from its rows."""
     by_job: dict[tuple, dict[tuple[str, str], Any]] = {}
     for r in rows:
@@ -157,7 +157,7 @@ def folder_notes(folder: KeptFolder) -> str:
               "Columns: docs/columns.md.", "", "## Sample sizes", ""]
     lines += _sizes(table) or ["- none recorded"]
     lines += ["", "## Caveats the run recorded", ""]
-    lines += _job_caveats(rows) or ["- none"]
+    lines += job_caveats(rows) or ["- none"]
     return "\n".join(lines) + "\n"
 
 

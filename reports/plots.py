@@ -1,8 +1,8 @@
 """PNG plots of a run (docs/usage.md section 2), drawn from numbers the attacks already computed.
 
 `write_plots(rows, arrays, out_dir)`: ROC curves per defense (log-log), a sample held-out trajectory
-(truth versus prediction), a reconstructed window against its truth, a recovered trajectory segment
-with its gaps, and the eps-grid plots of reports/eps_plots.py.
+(truth versus prediction), the headline attack's score histograms, a reconstructed window against its
+truth, a recovered trajectory segment with its gaps, and the eps-grid plots of reports/eps_plots.py.
 `arrays[(defense, eps)]` holds the curves and examples of one row; `rows` are the results rows.
 """
 from __future__ import annotations
@@ -15,10 +15,10 @@ import seaborn as sns
 
 from core.io import atomic_write
 from core.results import Row
-from core.schema import ARRAY_GIA, ARRAY_ROC, ARRAY_TRA, ARRAY_TRAJECTORY
+from core.schema import ARRAY_GIA, ARRAY_MIA_SCORES, ARRAY_ROC, ARRAY_TRA, ARRAY_TRAJECTORY
 from reports.eps_plots import eps_plots, frontier_plot
 from reports.figures import key_label, plt, save
-from reports.table import build_table
+from reports.table import build_table, file_stem
 
 CHANNELS = ("gyro x", "gyro y", "gyro z", "acc x", "acc y", "acc z")
 
@@ -44,6 +44,23 @@ def save_roc(roc: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]], path: Pa
         with open(p, "wb") as fh:
             np.savez(fh, **arrays)
     atomic_write(path, write)
+
+
+def score_plot(label: str, s: dict[str, Any], path: Path) -> None:
+    """Histograms of the headline attack's recording scores, members against non-members (pooled over
+    the targets, as the headline AUC is)."""
+    head = np.asarray(s["scores"][s["headline"]], dtype=float)
+    member = np.asarray(s["member"], dtype=bool)
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    finite = head[np.isfinite(head)]
+    bins = np.histogram_bin_edges(finite, bins=30) if finite.size else 10
+    for flag, name in ((False, "non-members"), (True, "members")):
+        ax.hist(head[(member == flag) & np.isfinite(head)], bins=bins, alpha=0.55, density=True,
+                label=f"{name} (n = {int((member == flag).sum())})")
+    ax.set(xlabel=f"{s['headline']} score (higher: more member-like)", ylabel="density",
+           title=f"{label}: recording scores")
+    ax.legend(fontsize=8)
+    save(fig, path)
 
 
 def window_plot(label: str, example: dict[str, np.ndarray], path: Path) -> None:
@@ -92,10 +109,12 @@ def write_plots(rows: list[Row], arrays: dict[tuple[str, Any], dict[str, Any]], 
     sns.set_theme(style="whitegrid", context="paper")
     before = set(out_dir.glob("*.png"))
     for key, arr in arrays.items():
-        stem = key[0] if key[1] is None else f"{key[0]}-eps{key[1]:g}"
+        stem = file_stem(*key)
         if ARRAY_ROC in arr:
             roc_plot(key_label(key), arr[ARRAY_ROC], out_dir / f"roc-{stem}.png")
             save_roc(arr[ARRAY_ROC], out_dir / f"roc-{stem}.npz")
+        if ARRAY_MIA_SCORES in arr:
+            score_plot(key_label(key), arr[ARRAY_MIA_SCORES], out_dir / f"scores-{stem}.png")
         if ARRAY_GIA in arr:
             window_plot(key_label(key), arr[ARRAY_GIA], out_dir / f"gia-{stem}.png")
         if arr.get(ARRAY_TRAJECTORY):

@@ -28,6 +28,11 @@ def row_label(defense: str, eps: float | None) -> str:
     return defense if eps is None else f"{defense} eps={eps:g}"
 
 
+def file_stem(defense: str, eps: float | None) -> str:
+    """How a row's plot files are named: 'roc-gani-eps1.png', 'roc-none.png' (stem after the kind)."""
+    return defense if eps is None else f"{defense}-eps{eps:g}"
+
+
 def build_table(rows: list[Row]) -> list[dict[str, Cell]]:
     """One dict per (defense, eps_target), in first-seen order, with the catalogue's columns as keys."""
     groups: dict[tuple, dict[str, list]] = defaultdict(lambda: defaultdict(list))

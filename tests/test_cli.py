@@ -91,7 +91,8 @@ def test_a_finished_run_prints_its_summary_and_where_its_results_are(tmp_path: P
     assert "done none (seed 0)" in printed  # the job callback ran, then the final summary
     assert f"results in {out}" in printed and "full table" in printed
     assert read_rows(out / "results.jsonl") == golden
-    assert {"table.csv", "table.md", "table.tex"} <= {p.name for p in out.iterdir()}
+    assert {"table.csv", "table.md", "table.tex", "report.html"} <= {p.name for p in out.iterdir()}
+    assert 'id="summary"' in (out / "report.html").read_text()
 
 
 @pytest.mark.slow
@@ -179,12 +180,17 @@ def test_report_only_and_the_ci_gate(tmp_path: Path, capsys, none_run: Path) -> 
     code, out = smoke(tmp_path, "--defense", "none", *LIGHT_GIA, "--write-baseline", str(baseline))
     assert code == 0 and json.loads(baseline.read_text())["profile"] == "smoke"
     tables = {name: (out / name).read_bytes() for name in ("table.csv", "table.tex", "table.md")}
-    for f in [*out.glob("table.*"), *out.glob("*.png")]:
+    report = (out / "report.html").read_text()
+    for f in [*out.glob("table.*"), *out.glob("*.png"), out / "report.html"]:
         f.unlink()
     assert run_audit.main(["--report-only", str(out), "--quiet"]) == 0  # no training, no data
     assert {name: (out / name).read_bytes() for name in tables} == tables
     pngs = {p.name for p in out.glob("*.png")}
-    assert {"roc-none.png", "gia-none.png", "tra-none.png", "trajectory-none.png"} <= pngs
+    assert {"roc-none.png", "scores-none.png", "gia-none.png", "tra-none.png", "trajectory-none.png"} <= pngs
+    # report.html is rebuilt with every figure embedded (the PNG bytes may differ: matplotlib's metadata)
+    rebuilt = (out / "report.html").read_text()
+    assert rebuilt.count("data:image/png") == report.count("data:image/png") >= len(pngs)
+    assert "Missing from this folder" not in rebuilt
     capsys.readouterr()
     # the gate passes on the baseline's own run, whether re-run from the cache or re-reported
     assert smoke(tmp_path, "--defense", "none", *LIGHT_GIA, "--check", str(baseline))[0] == 0
