@@ -169,21 +169,33 @@ def plan_measures(cfg: AuditConfig, target: TrainedModel, train_idx: np.ndarray,
 
 
 def sampling_measures(target: TrainedModel) -> list[Measure]:
-    """Whether the target trained as planned: the steps it ran against `plan.steps`, and the rate at
+    """Whether the target trained as planned: the steps it ran against `plan.steps`, the rate at
     which its sampler drew each unit against `plan.sample_rate`, with the two-sided exact binomial
-    test of that rate where the draws are independent (Poisson sampling of windows or units; the
-    shuffled sampler's batches are fixed by construction: no test). Nothing for a model trained before
-    the history recorded them."""
+    test of that rate, and the spread of its batch sizes against Poisson's. Both tests run where the
+    draws should be independent coins: where the sampler is Poisson (windows or units) *or the claim
+    says it is* (`Guarantee.sampler`), so that shuffled batches accounted as Poisson are tested as
+    Poisson, and fail the spread test: a shuffle's batch sizes are fixed, Poisson's vary with variance
+    N q (1 - q). The spread test is Pearson's: X = sum_t (b_t - N q)^2 / (N q (1 - q)) is chi-square
+    with T degrees of freedom under the claim, and `inclusion_dispersion_p` is its lower tail (too
+    little spread). Nothing for a model trained before the history recorded them."""
     h = target.history
     if not h or any("steps" not in e for e in h):
         return []
     steps, drawn = sum(int(e["steps"]) for e in h), sum(int(e["sampled"]) for e in h)
-    trials = target.plan.dataset_size * steps
-    poisson = target.defense.unit_sampling() is not None or target.defense.sampler == "poisson"
-    p = float(stats.binomtest(drawn, trials, target.plan.sample_rate).pvalue) if poisson and trials else None
+    n, q = target.plan.dataset_size, target.plan.sample_rate
+    trials = n * steps
+    d = target.defense
+    poisson = d.unit_sampling() is not None or d.sampler == "poisson" or d.guarantee().sampler == "poisson"
+    p = float(stats.binomtest(drawn, trials, q).pvalue) if poisson and trials else None
+    spread = None
+    if poisson and steps and 0 < q < 1 and all("sampled_sq" in e for e in h):
+        sq = sum(int(e["sampled_sq"]) for e in h)
+        x = (sq - 2 * n * q * drawn + steps * (n * q) ** 2) / (n * q * (1 - q))  # sum_t (b_t - Nq)^2 / var
+        spread = float(stats.chi2.cdf(x, steps))
     return [Measure(schema.RUN, "steps_run", float(steps)),
             Measure(schema.RUN, "inclusion_rate", drawn / trials if trials else float("nan")),
-            Measure(schema.RUN, "inclusion_p", p)]
+            Measure(schema.RUN, "inclusion_p", p),
+            Measure(schema.RUN, "inclusion_dispersion_p", spread)]
 
 
 def run_defense(cfg: AuditConfig, name: str, eps: float | None, seed: int, windows: WindowSet, *,

@@ -141,6 +141,10 @@ def plan_failures(row: dict[str, Cell]) -> list[str]:
     if isinstance(p, int | float) and p < INCLUSION_P:
         out.append(f"the target's sampler drew units at rate {row.get('inclusion_rate')}, not the plan's q "
                    f"(binomial p = {p:.2g}; the accountant assumes q)")
+    spread = row.get("inclusion_dispersion_p")
+    if isinstance(spread, int | float) and spread < INCLUSION_P:
+        out.append(f"the target's batch sizes vary less than Poisson sampling at the plan's q would make them "
+                   f"(dispersion p = {spread:.2g}): batches were not drawn as the accountant assumes")
     return out
 
 

@@ -88,7 +88,8 @@ class TrainedModel:
     model: ConvXformer
     defense: Defense
     plan: TrainingPlan
-    history: list[dict[str, float]]  # per epoch: train_loss, val_loss, lr, steps, sampled (+ clip_summary's keys)
+    history: list[dict[str, float]]  # per epoch: train_loss, val_loss, lr, steps, sampled, sampled_sq (sum of
+    # squared batch sizes) (+ clip_summary's keys)
     early_state: dict[str, torch.Tensor]  # model weights after `early_checkpoint_epoch`
     early_defense_state: dict
     from_cache: bool
@@ -246,7 +247,7 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
         for epoch in range(train_cfg.epochs):
             model.train()
             perm = torch.randperm(total_n, generator=gen).numpy()
-            total, count, steps_run, sampled = 0.0, 0, 0, 0
+            total, count, steps_run, sampled, sampled_sq = 0.0, 0, 0, 0, 0
             clip_rows: list[torch.Tensor] = []
             for step in range(steps_per_epoch):
                 groups = None
@@ -262,6 +263,7 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
                         chosen = perm[step * plan.batch_size:(step + 1) * plan.batch_size]
                     picked, extra = train_idx[chosen[chosen < n]], chosen[chosen >= n] - n
                 steps_run, sampled = steps_run + 1, sampled + len(chosen)  # what the sampler drew (units or rows)
+                sampled_sq += len(chosen) ** 2  # the batch sizes' spread: Poisson's varies, a shuffle's does not
                 x, y = windows.batch(picked)
                 x, y = augment(x, y, train_cfg.augment, generator=gen)
                 drop_u = torch.rand(len(picked), model.n_drop, generator=gen)
@@ -282,6 +284,7 @@ def train_model(*, model_cfg: ModelConfig, train_cfg: TrainConfig, windows: Wind
             sched.step(val)
             history.append({"epoch": epoch + 1, "train_loss": train_loss, "val_loss": val,
                             "lr": opt.param_groups[0]["lr"], "steps": steps_run, "sampled": sampled,
+                            "sampled_sq": sampled_sq,
                             **clip_summary(clip_rows)})
             progress.advance(note=f"train {train_loss:.3f} val {val:.3f}")
             log.info("%s epoch %d: train %.4f val %.4f", label, epoch + 1, train_loss, val)

@@ -1,6 +1,7 @@
 """Whether a training ran as its claim was accounted: every epoch records the steps it ran and how
 many units its sampler drew; the job turns them into `steps_run`, `inclusion_rate` and an exact
-binomial test against the plan's q; the gate fails a row whose steps or rate are off."""
+binomial test against the plan's q, and a test of the batch sizes' spread (a shuffle's fixed batches
+accounted as Poisson fail it); the gate fails a row whose steps, rate or spread are off."""
 from __future__ import annotations
 
 import dataclasses
@@ -29,11 +30,21 @@ def test_a_training_records_its_steps_and_draws_and_passes_its_own_plan(name: st
     assert got["steps_run"] == m.plan.steps == sum(e["steps"] for e in m.history)
     if name == "dpsgd":  # Poisson: the rate is q up to binomial noise, and the test says so
         assert got["inclusion_rate"] == pytest.approx(m.plan.sample_rate, rel=0.2) and got["inclusion_p"] > 1e-3
-    else:  # shuffled fixed-size batches: no random rate to test
-        assert got["inclusion_p"] is None
+        assert got["inclusion_dispersion_p"] > 1e-3  # ... and so do the batch sizes' spread
+    else:  # shuffled fixed-size batches, and no claim that they are Poisson: no random rate to test
+        assert got["inclusion_p"] is None and got["inclusion_dispersion_p"] is None
     doubled = dataclasses.replace(m, history=[{**e, "sampled": 2 * e["sampled"]} for e in m.history])
     if name == "dpsgd":  # a sampler drawing at 2q is caught
         assert {x.metric: x.value for x in sampling_measures(doubled)}["inclusion_p"] < 1e-6
+        # batches of one fixed size at the same mean rate (a shuffle) pass the rate test and fail the spread test
+        fixed = dataclasses.replace(m, history=[{**e, "sampled_sq": e["sampled"] ** 2 / e["steps"]}
+                                                for e in m.history])
+        spread = {x.metric: x.value for x in sampling_measures(fixed)}
+        assert spread["inclusion_p"] == got["inclusion_p"] and spread["inclusion_dispersion_p"] < 1e-6
+
+
+def base_of(row: dict) -> dict:
+    return {"rows": [{"defense": row["defense"], "eps_target": row["eps_target"], "metrics": {}, "verdicts": {}}]}
 
 
 def test_the_gate_fails_a_row_that_skipped_steps_or_sampled_at_another_rate() -> None:
@@ -44,5 +55,8 @@ def test_the_gate_fails_a_row_that_skipped_steps_or_sampled_at_another_rate() ->
     fast = {**ok, "inclusion_p": 1e-9, "inclusion_rate": 0.02}
     assert "ran 90 of its 100 planned steps" in plan_failures(short)[0]
     assert "not the plan's q" in plan_failures(fast)[0]
-    base = {"rows": [{"defense": "dpsgd", "eps_target": 1.0, "metrics": {}, "verdicts": {}}]}
+    flat = {**ok, "inclusion_dispersion_p": 1e-12}
+    assert "vary less than Poisson sampling" in plan_failures(flat)[0] and not check([flat], base_of(flat)).passed
+    assert plan_failures({**ok, "inclusion_dispersion_p": 0.3}) == []
+    base = base_of(ok)
     assert check([ok], base).passed and not check([short], base).passed and not check([fast], base).passed
