@@ -23,6 +23,7 @@ from reports.glossary import glossary_markdown
 from reports.headline import block_specs, replace_blocks, rows_block
 from reports.notes import KeptFolder, folder_notes, index_markdown, read_provenance
 from reports.table import build_table
+from reports.zoo import zoo_block
 
 RESULTS = "results"
 DOCS_WITH_BLOCKS = ("README.md", "docs/findings.md")
@@ -77,10 +78,13 @@ def _order(rows: list) -> list:
 
 def render_block(spec: str, folders: list[KeptFolder]) -> str:
     """A block's body from its spec: `headline FOLDER [eps=E]` (the kept folders under FOLDER, only
-    the jobs at eps E and those without eps) or `grid FOLDER` (every job under FOLDER)."""
+    the jobs at eps E and those without eps), `grid FOLDER` (every job under FOLDER) or `zoo FOLDER`
+    (the planted bugs beside their twins, reports/zoo.py)."""
     parts = spec.split()
-    if len(parts) not in (2, 3) or parts[0] not in ("headline", "grid"):
-        raise InputError(f"generated block {spec!r}: expected 'headline FOLDER [eps=E]' or 'grid FOLDER'")
+    kinds = {"headline": (2, 3), "grid": (2, 3), "zoo": (2,)}
+    if not parts or parts[0] not in kinds or len(parts) not in kinds[parts[0]]:
+        raise InputError(f"generated block {spec!r}: expected 'headline FOLDER [eps=E]', 'grid FOLDER' or "
+                         "'zoo FOLDER'")
     source = parts[1].rstrip("/")
     chosen = [f for f in folders if f.path == source or f.path.startswith(source + "/")]
     if not chosen:
@@ -100,6 +104,8 @@ def render_block(spec: str, folders: list[KeptFolder]) -> str:
         used = {(r.defense, r.eps_target) for r in rows}
         chosen = [f for f in chosen if any((r.defense, r.eps_target) in used for r in f.rows)]
     stale = {(r.defense, r.eps_target) for f in chosen if not f.current for r in f.rows}
+    if parts[0] == "zoo":
+        return zoo_block(build_table(_order(rows)), source, stale=bool(stale))
     return rows_block(build_table(_order(rows)), source, n_folders=len(chosen), stale=stale)
 
 
