@@ -1,4 +1,4 @@
-"""The zoo's table (docs/audits.md section 6): one line per planted bug, beside its honest twin.
+"""The zoo's table (docs/audits.md section 8): one line per planted bug, beside its honest twin.
 
 A zoo run holds pairs of rows, a bug `X` and its twin `X-twin` (tests/plugins/zoo/). For each, the
 table shows what every check said: the step audit's bound (ceiling) against the per-step claim and

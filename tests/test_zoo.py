@@ -1,7 +1,9 @@
-"""The zoo of planted bugs (tests/plugins/zoo/, docs/audits.md section 6): each file is a DP-SGD
+"""The zoo of planted bugs (tests/plugins/zoo/, docs/audits.md section 8): each file is a DP-SGD
 plug-in with one classic implementation bug and its honest twin. The step audit refutes the bugs it
-can see and never a twin; shuffled batches accounted as Poisson fail the sampling check instead; the
-bugs no audit here sees yet are pinned as such, so that the zoo's table changes when the audits do."""
+can see and never a twin (per-tensor clipping only with a canary spread over every tensor, division by
+the realised batch size only through the release's norm); shuffled batches accounted as Poisson fail
+the sampling check instead. `CAUGHT` pins which check catches which bug, so that the zoo's table and
+this test change together."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -17,13 +19,16 @@ from core.cache import Cache
 from defenses import TrainingPlan, load_plugins
 from pipeline.job import sampling_measures
 from reports.check import plan_failures
+from reports.zoo import zoo_block, zoo_pairs
 from targets.model import ModelConfig
 from targets.train import TrainConfig, train_model
 
 ZOO = Path(__file__).parent / "plugins" / "zoo"
-# which check catches each bug today (None: none yet; docs/audits.md section 6 says what would)
+# which check catches each bug (docs/audits.md section 8)
 CAUGHT = {"noise_on_sum": "step", "data_noise": "step", "reseeded_noise": "step",
-          "shuffle_as_poisson": "sampling", "per_tensor_clip": None, "realised_batch": None}
+          "shuffle_as_poisson": "sampling", "per_tensor_clip": "step", "realised_batch": "step"}
+# the canary shape and read that must find a bug where one coordinate cannot (attacks/audit/canaries.py)
+FOUND_BY = {"per_tensor_clip": ("spread", "proj:"), "realised_batch": ("dirac", "norm:")}
 PLAN = TrainingPlan(dataset_size=1000, batch_size=50, steps=100, eps=1.0, delta=1e-5)
 
 pytestmark = pytest.mark.usefixtures("builtin_registry", "one_thread")  # tests/conftest.py
@@ -50,15 +55,19 @@ def test_every_zoo_file_is_a_bug_with_its_twin_and_the_same_claim() -> None:
 def test_the_step_audit_refutes_the_bugs_it_can_see_and_never_a_twin(stem: str) -> None:
     catalog, bug, twin = pair(stem)
     g = torch.Generator().manual_seed(0)
-    grads = {"w": torch.randn(50, 8, 6, generator=g), "b": torch.randn(50, 8, generator=g),
-             "v": torch.randn(50, 4, 4, generator=g)}
-    cfg = StepAuditConfig(n_trials=2000, pilot_trials=400, slow_trials=1000)
+    # 30 tensors (a spread canary moves per-tensor clipping's sum sqrt(30) times further) of 27,000
+    # coordinates in all (the squared norm then resolves the 2 / B change of scale a realised B makes)
+    grads = {f"t{i}": torch.randn(50, 30, 30, generator=g) for i in range(30)}
+    cfg = StepAuditConfig(n_trials=600, pilot_trials=200, slow_trials=600)
     results = {n: audit_step(catalog.spec(n, {}).build(PLAN), grads, config=cfg,
                              generator=torch.Generator().manual_seed(1)) for n in (bug, twin)}
     assert results[twin].verdict != "violated"
     if CAUGHT[stem] == "step":
         assert results[bug].verdict == "violated" and results[bug].eps_lb > results[bug].eps_claimed
-    else:  # a known gap (or another check's bug): the one-coordinate step game does not see it
+        if stem in FOUND_BY:
+            shape, read = FOUND_BY[stem]
+            assert results[bug].canary_shape == shape and results[bug].statistic.startswith(read)
+    else:  # another check's bug: the step game does not see it
         assert results[bug].verdict != "violated"
 
 
@@ -80,3 +89,21 @@ def test_shuffled_batches_accounted_as_poisson_fail_the_sampling_check_and_the_t
     row = {"defense": bug, "eps_target": 1.0, **got[bug]}
     assert any("vary less than Poisson" in f for f in plan_failures(row))
     assert plan_failures({**row, **got[twin]}) == []
+
+
+def test_the_zoo_table_pairs_each_bug_with_its_twin_and_counts_what_was_caught() -> None:
+    quiet = {"verdict_step": "inconclusive", "verdict_onerun": "inconclusive", "eps_lb_step": 0.2,
+             "eps_lb_step_max": 4.4, "eps_step_claimed": 1.8, "inclusion_dispersion_p": 0.4}
+    table = [{"defense": "a", **quiet, "verdict_step": "violated", "eps_lb_step": 4.4},
+             {"defense": "a-twin", **quiet},
+             {"defense": "b", **quiet, "inclusion_dispersion_p": 1e-9},  # caught by the sampling check alone
+             {"defense": "b-twin", **quiet},
+             {"defense": "c", **quiet}, {"defense": "c-twin", **quiet, "verdict_onerun": "violated"},
+             {"defense": "lonely", **quiet}]  # no twin: not a zoo pair
+    assert [(b["defense"], t["defense"]) for b, t in zoo_pairs(table)] == [("a", "a-twin"), ("b", "b-twin"),
+                                                                           ("c", "c-twin")]
+    block = zoo_block(table, "results/zoo", stale=False)
+    assert "2 of 3 bugs caught; 1 of 3 twins flagged." in block and "lonely" not in block
+    line = next(x for x in block.splitlines() if x.startswith("| `b` | bug |"))
+    assert "failed (spread p = 1e-09)" in line and line.endswith("| yes |")
+    assert "4.40 (4.40) / 1.80 | violated" in block

@@ -61,6 +61,7 @@ from attacks.audit.bounds import (
     p_value_from_rates,
     verdict,
 )
+from attacks.audit.canaries import READS, SHAPES, Game, replay_reads, spread_canary, spread_coords
 from attacks.audit.power import step_power
 from core.config import Config, require
 from defenses.base import Defense, Grads, has_closed_form, matrix_shape
@@ -83,7 +84,8 @@ class StepAuditConfig(Config):
     costs a matrix decomposition per draw (`Defense.costly_draws`); canary_param: parameter holding
     the Dirac (None: largest >= 2-D one);
     batch_size: B (None: plan.batch_size); neighbour: "data" (real per-sample gradients) or "zeros"
-    (the auditor's own batch of zero gradients); statistics: candidates chosen on the pilot; alpha:
+    (the auditor's own batch of zero gradients); statistics: candidates chosen on the pilot; shapes:
+    the canary shapes a replayed release is searched over (attacks/audit/canaries.py); alpha:
     1 - confidence of each bound; fast: use the defense's closed form where it has one; power_sims:
     simulations behind the verdict's power (attacks/audit/power.py)."""
 
@@ -99,6 +101,7 @@ class StepAuditConfig(Config):
     batch_size: int | None = None
     neighbour: str = "data"
     statistics: tuple[str, ...] = STATISTICS
+    shapes: tuple[str, ...] = SHAPES
     alpha: float = 0.05
     fast: bool = True
     power_sims: int = 40
@@ -118,6 +121,8 @@ class StepAuditConfig(Config):
         require(self.neighbour in NEIGHBOURS, self, "neighbour", self.neighbour, f"one of {NEIGHBOURS}")
         ok = len(self.statistics) > 0 and all(s in STATISTICS for s in self.statistics)
         require(ok, self, "statistics", self.statistics, f"a non-empty subset of {STATISTICS}")
+        ok = len(self.shapes) > 0 and all(x in SHAPES for x in self.shapes)
+        require(ok, self, "shapes", self.shapes, f"a non-empty subset of {SHAPES}")
         require(0 < self.alpha < 1, self, "alpha", self.alpha, "must be in (0, 1)")
 
 
@@ -150,6 +155,7 @@ class StepAuditResult:
     canary_param: str
     canary_index: tuple[int, int]  # (row, column) of the matricized parameter
     canary_norm: float
+    canary_shape: str  # "dirac" (one coordinate of one tensor) or "spread" (one in every tensor)
     scores: np.ndarray  # (n_neg + n_pos,) the chosen statistic per evaluation draw, world 0 first
     included: np.ndarray  # (n_neg + n_pos,) canary in the input
 
@@ -241,30 +247,63 @@ def audit_step(defense: Defense, source: GradSource, *, config: StepAuditConfig,
         index = row * m_cols + col
         n_c = _canary_norm(defense, base, param, cfg)
         canary = defense.canary_gradient(param, index, n_c, base)
-        worlds = _inputs(defense, base, canary)
-        pilot = [_draws(defense, w, param, index, n_pilot // 2, fast, generator) for w in worlds]
-        evals = [_draws(defense, w, param, index, n_eval // 2, fast, generator) for w in worlds]
+        games = {"dirac": Game("dirac", ((param, index),), _inputs(defense, base, canary))}
+        if not fast:  # a replayed release: search canary shapes and reads beyond one coordinate
+            for shape in (x for x in cfg.shapes if x != "dirac"):
+                coords = spread_coords(base)
+                games[shape] = Game(shape, coords, _inputs(defense, base, spread_canary(defense, coords, n_c, base)))
+            games = {k: g for k, g in games.items() if k in cfg.shapes}
+        pilot: dict[tuple[str, str], list[np.ndarray]] = {}
+        for shape, game in games.items():
+            if fast:
+                pilot[(shape, "coord")] = [_draws(defense, w, param, index, n_pilot // 2, fast, generator)
+                                           for w in game.worlds]
+                continue
+            reads = [replay_reads(defense, w, game.coords, n_pilot // 2, generator=generator) for w in game.worlds]
+            pilot.update({(shape, key): [r[key] for r in reads] for key in READS[shape]})
+        chosen = _choose(pilot, cfg, defense.plan.delta)
+        game = games[chosen[0][0]]
+        if fast:
+            evals = [_draws(defense, w, param, index, n_eval // 2, fast, generator) for w in game.worlds]
+        else:
+            evals = [replay_reads(defense, w, game.coords, n_eval // 2, generator=generator)[chosen[0][1]]
+                     for w in game.worlds]
     finally:
         defense.load_state_dict(original)
-    return _decide(defense, pilot, evals, cfg, fast=fast, param=param, cell=(row, col), n_c=n_c)
+    n_pilot_used = sum(a.size for a in next(iter(pilot.values())))
+    return _decide(defense, chosen, n_pilot_used, evals, cfg, fast=fast, param=param, cell=(row, col), n_c=n_c)
 
 
-def _decide(defense: Defense, pilot: list[np.ndarray], evals: list[np.ndarray], cfg: StepAuditConfig, *,
-            fast: bool, param: str, cell: tuple[int, int], n_c: float) -> StepAuditResult:
-    """Statistic and threshold on the pilot draws; both bounds on the evaluation draws."""
-    delta = defense.plan.delta
-    y_pilot = np.r_[np.zeros(pilot[0].size, bool), np.ones(pilot[1].size, bool)]
-    raw_pilot = np.r_[pilot[0], pilot[1]]
-    sign = 1.0 if pilot[1].mean() >= pilot[0].mean() else -1.0  # orient "inner": the canary raises it
-    transform = {"inner": lambda r: sign * r, "abs": np.abs}
+Chosen = tuple[tuple[str, str], str, float, float]  # ((shape, read), statistic, threshold, sign)
+
+
+def _choose(pilot: dict[tuple[str, str], list[np.ndarray]], cfg: StepAuditConfig, delta: float) -> Chosen:
+    """The (canary shape, read), statistic and threshold with the largest pilot bound; `sign`
+    orients "inner" so that the canary raises it."""
     best = None
-    for stat in cfg.statistics:
-        thr, e_pilot = choose_threshold(transform[stat](raw_pilot), y_pilot, delta=delta, alpha=cfg.alpha)
-        if best is None or e_pilot > best[2]:
-            best = (stat, thr, e_pilot)
-    stat, thr, _ = best
+    for cand, (w0, w1) in pilot.items():
+        y_pilot = np.r_[np.zeros(w0.size, bool), np.ones(w1.size, bool)]
+        raw = np.r_[w0, w1]
+        sign = 1.0 if w1.mean() >= w0.mean() else -1.0
+        for stat in cfg.statistics:
+            thr, e_pilot = choose_threshold(_transform(stat, sign, raw), y_pilot, delta=delta, alpha=cfg.alpha)
+            if best is None or e_pilot > best[0]:
+                best = (e_pilot, (cand, stat, thr, sign))
+    return best[1]
+
+
+def _transform(stat: str, sign: float, raw: np.ndarray) -> np.ndarray:
+    return sign * raw if stat == "inner" else np.abs(raw)
+
+
+def _decide(defense: Defense, chosen: Chosen, n_pilot: int, evals: list[np.ndarray], cfg: StepAuditConfig, *,
+            fast: bool, param: str, cell: tuple[int, int], n_c: float) -> StepAuditResult:
+    """Both bounds on the evaluation draws of the candidate chosen on the pilot."""
+    delta = defense.plan.delta
+    (shape, read), stat, thr, sign = chosen
+    name = stat if (shape, read) == ("dirac", "coord") else f"{read}:{stat}"  # e.g. "proj:inner", "norm:abs"
     y = np.r_[np.zeros(evals[0].size, bool), np.ones(evals[1].size, bool)]
-    s = transform[stat](np.r_[evals[0], evals[1]])
+    s = _transform(stat, sign, np.r_[evals[0], evals[1]])
     n_pos = int(y.sum())
     n_neg = y.size - n_pos
     fp, fn = int(((s >= thr) & ~y).sum()), int(((s < thr) & y).sum())
@@ -274,17 +313,17 @@ def _decide(defense: Defense, pilot: list[np.ndarray], evals: list[np.ndarray], 
     # the GDP bound only where its model holds: both worlds Gaussian with one variance
     mu = gdp_mu_lower(sign * evals[0], sign * evals[1], alpha=cfg.alpha) if gdp_valid(normal_p, equal_var_p) else None
     claim = defense.per_step_claim()
-    power = None if claim is None else step_power(claim=claim, delta=delta, n_pilot=y_pilot.size, n_neg=n_neg,
+    power = None if claim is None else step_power(claim=claim, delta=delta, n_pilot=n_pilot, n_neg=n_neg,
                                                   n_pos=n_pos, alpha=cfg.alpha, sims=cfg.power_sims, seed=0)
     p_claim = None if claim is None else p_value_from_rates(fp=fp, n_neg=n_neg, fn=fn, n_pos=n_pos, delta=delta,
                                                             eps=claim)
     res = StepAuditResult(
         defense=defense.name, eps_lb=eps_lb, eps_lb_gdp=None if mu is None else gdp_epsilon(mu, delta),
-        mu_lb=mu, eps_claimed=claim, verdict=verdict(eps_lb, claim, ceiling, power=power), statistic=stat,
+        mu_lb=mu, eps_claimed=claim, verdict=verdict(eps_lb, claim, ceiling, power=power), statistic=name,
         threshold=thr, power=power, p_claim=p_claim, gdp_normal_p=normal_p, gdp_equal_var_p=equal_var_p,
-        fp=fp, n_neg=n_neg, fn=fn, n_pos=n_pos, max_certifiable=ceiling, n_trials=y.size, n_pilot=y_pilot.size,
+        fp=fp, n_neg=n_neg, fn=fn, n_pos=n_pos, max_certifiable=ceiling, n_trials=y.size, n_pilot=n_pilot,
         fast=fast, delta=delta, alpha=cfg.alpha, canary_param=param, canary_index=cell, canary_norm=n_c,
-        scores=s, included=y,
+        canary_shape=shape, scores=s, included=y,
     )
     log.info("step audit %s: eps_lb %.3f (max %.3f, GDP %s) vs claim %s -> %s", res.defense, res.eps_lb,
              res.max_certifiable, res.eps_lb_gdp, claim, res.verdict)
