@@ -133,7 +133,8 @@ def significant_violations(table: list[dict[str, Cell]], alpha: float = FAMILY_A
 
 
 def plan_failures(row: dict[str, Cell]) -> list[str]:
-    """A training that did not run as its claim was accounted: other steps, or another sampling rate."""
+    """A row whose evidence does not describe its training: other steps, another sampling rate or
+    spread than the claim was accounted with, or a step audit whose closed form is not the release."""
     out = []
     steps, ran, p = row.get("steps"), row.get("steps_run"), row.get("inclusion_p")
     if isinstance(steps, int | float) and isinstance(ran, int | float) and ran != steps:
@@ -141,6 +142,10 @@ def plan_failures(row: dict[str, Cell]) -> list[str]:
     if isinstance(p, int | float) and p < INCLUSION_P:
         out.append(f"the target's sampler drew units at rate {row.get('inclusion_rate')}, not the plan's q "
                    f"(binomial p = {p:.2g}; the accountant assumes q)")
+    form = row.get("form_p")
+    if isinstance(form, int | float) and form < INCLUSION_P:
+        out.append(f"the step audit's closed form disagrees with the defense's release (KS p = {form:.2g}): its "
+                   "bound speaks of the formula, not of the code that trained the target")
     spread = row.get("inclusion_dispersion_p")
     if isinstance(spread, int | float) and spread < INCLUSION_P:
         out.append(f"the target's batch sizes vary less than Poisson sampling at the plan's q would make them "

@@ -162,6 +162,10 @@ CATALOGUE: tuple[Column, ...] = (
     C(name="p_step", source=(AUDIT_STEP, "p_claim"), kind="number",
       description="the step audit's p-value of the per-step claim (the smallest alpha at which its bound exceeds "
                   "it); the gate corrects these for multiplicity (docs/gate.md)"),
+    C(name="form_p", source=(AUDIT_STEP, "form_p"), kind="number",
+      description="where the step audit used a closed form: the KS test of its draws against replays of the "
+                  "defense's `release` at the audited coordinate (Bonferroni over the two worlds); the gate fails "
+                  "a row below 0.001 (the bound would speak of the formula, not the code)"),
     C(name="power_step", source=(AUDIT_STEP, "power"), kind="fraction",
       description="the step audit's power: how often it refutes a claim false by a factor of two (simulated; "
                   "`not refuted` needs at least 80 %)"),

@@ -105,6 +105,10 @@ def job_caveats(rows: list[Row]) -> list[str]:
                 if isinstance(claim, int | float) and math.isfinite(claim) and ceiling <= claim:
                     notes.append(f"{name} ceiling {ceiling:.2f} is not above the claim {claim:.3g}: this audit "
                                  "could not have refuted it")
+        form = v.get(("audit.step", "form_p"))
+        if isinstance(form, int | float) and form < 1e-3:
+            notes.append(f"the step audit's closed form disagrees with the release (KS p = {form:.2g}): its bound "
+                         "describes the formula, not the code")
         fpr_min = v.get(("mia.best", "fpr_min"))
         unresolved = [f"{f:g} %" for f in (1, 0.1) if isinstance(fpr_min, int | float) and fpr_min > f / 100]
         if unresolved:

@@ -2,9 +2,10 @@
 
 A zoo run holds pairs of rows, a bug `X` and its twin `X-twin` (tests/plugins/zoo/). For each, the
 table shows what every check said: the step audit's bound (ceiling) against the per-step claim and
-its verdict, the one-run audit's verdict, and the sampling check (`reports/check.py::plan_failures`,
-with the batch-size spread test's p-value). A bug is *caught* when a verdict is `violated` or the
-sampling check fails; a twin should be caught by nothing. Numbers come from the kept run folder only.
+its verdict, the one-run audit's verdict, and the plan checks (`reports/check.py::plan_failures`:
+steps, sampling rate and spread, closed form; with the batch-size spread test's p-value). A bug is
+*caught* when a verdict is `violated` or a plan check fails; a twin should be caught by nothing.
+Numbers come from the kept run folder only.
 """
 from __future__ import annotations
 
@@ -14,8 +15,8 @@ from reports.check import plan_failures
 from reports.table import Cell, markdown_table
 
 TWIN = "-twin"
-HEAD = ("bug", "row", "step eps_lb (ceiling) / claim", "step verdict", "one-run verdict", "sampling check",
-        "caught")
+HEAD = ("bug", "row", "step eps_lb (ceiling) / claim", "step verdict", "one-run verdict",
+        "plan checks (sampling, closed form)", "caught")
 
 
 def _num(v: Cell, digits: int = 2) -> str:
@@ -23,7 +24,7 @@ def _num(v: Cell, digits: int = 2) -> str:
 
 
 def caught(row: dict[str, Cell]) -> bool:
-    """Whether any check flagged the row: a `violated` verdict or a failed sampling check."""
+    """Whether any check flagged the row: a `violated` verdict or a failed plan check."""
     return "violated" in (row.get("verdict_step"), row.get("verdict_onerun")) or bool(plan_failures(row))
 
 
@@ -53,7 +54,7 @@ def zoo_block(table: list[dict[str, Cell]], source: str, *, stale: bool) -> str:
     n_bugs = sum(caught(b) for b, _ in pairs)
     n_twins = sum(caught(t) for _, t in pairs)
     lines = [f"From the kept folder `{source}` (how it was made: its NOTES.md). Each bug beside its honest "
-             "twin; `caught`: a `violated` verdict or a failed sampling check.", "",
+             "twin; `caught`: a `violated` verdict or a failed plan check.", "",
              markdown_table(HEAD, body).rstrip("\n"), "",
              f"{n_bugs} of {len(pairs)} bugs caught; {n_twins} of {len(pairs)} twins flagged."]
     if stale:

@@ -45,7 +45,7 @@ def test_csv_has_the_design_columns_in_order_and_fractions_in_unit_interval() ->
     required = ["defense", "eps_target", "delta", "guarantee", "privacy_unit", "eps_claimed", "eps_claimed_pld",
                 "eps_step_claimed",
                 "eps_lb_onerun", "eps_lb_onerun_max", "eps_lb_step", "eps_lb_step_max", "eps_lb_step_gdp",
-                "p_step", "power_step", "power_onerun", "p_onerun",
+                "p_step", "form_p", "power_step", "power_onerun", "p_onerun",
                 "verdict_onerun", "verdict_step", "mia_attack", "mia_success", "mia_success_lo", "mia_success_hi",
                 "mia_auc", "mia_auc_lo", "mia_auc_hi", "mia_auc_target_mean", "mia_auc_target_min",
                 "mia_auc_target_max", "mia_aggregation", "mia_tpr_1pct", "mia_tpr_1pct_lo", "mia_tpr_1pct_hi",

@@ -20,6 +20,7 @@ from defenses.accounting import gaussian_step_epsilon
 from defenses.base import Defense, TrainingPlan, has_closed_form
 from defenses.dpsgd import DpSgd
 from defenses.gaussian import add_noise, per_sample_batch, weighted_sum
+from reports.check import plan_failures
 
 PLAN = TrainingPlan(dataset_size=1000, batch_size=50, steps=100, eps=1.0, delta=1e-5)
 KS_LEVEL = 1e-3  # fast and replayed draws must not differ at this level (about 1 false alarm in 1000)
@@ -316,3 +317,26 @@ def test_a_low_rank_release_gets_no_gdp_bound_and_dpsgd_keeps_it():
     low = audit_step(warm(make("gani")), pool(), config=cfg, generator=gen(6))
     assert dp.eps_lb_gdp is not None and dp.gdp_normal_p >= 1e-3
     assert low.eps_lb_gdp is None and min(low.gdp_normal_p, low.gdp_equal_var_p) < 1e-3
+
+
+class LyingForm(DpSgd):
+    """A closed form that is not its release: it draws a tenth of the noise `release` adds."""
+
+    name = "lying-form"
+
+    def release_samples(self, grads, param, index, n, *, generator):
+        honest = super().release_samples(grads, param, index, n, generator=generator)
+        return honest.mean() + 0.1 * (honest - honest.mean())
+
+
+def test_every_row_checks_its_closed_form_against_the_release() -> None:
+    cfg = StepAuditConfig(n_trials=4000, pilot_trials=1000, form_check=200)
+    honest = audit_step(make("dpsgd"), pool(), config=cfg, generator=gen(0))
+    lying = audit_step(LyingForm(DpSgd.config_cls(), PLAN), pool(), config=cfg, generator=gen(0))
+    assert honest.fast and lying.fast  # both audited through their closed forms
+    assert honest.form_p > 1e-3 > lying.form_p
+    row = {"defense": "x", "eps_target": 1.0, "form_p": lying.form_p}
+    assert any("closed form disagrees" in f for f in plan_failures(row)) and not plan_failures({**row, "form_p": 0.5})
+    off = audit_step(make("dpsgd"), pool(), config=StepAuditConfig(n_trials=400, pilot_trials=100, form_check=0),
+                     generator=gen(0))
+    assert off.form_p is None

@@ -26,6 +26,7 @@ import math
 
 import numpy as np
 import torch
+from scipy import stats
 
 from defenses.base import Defense, Grads
 
@@ -83,3 +84,17 @@ def replay_reads(defense: Defense, grads: Grads, coords: tuple[tuple[str, int], 
 
 # which reads of a game's replays are candidate statistics
 READS = {"dirac": ("coord", "norm"), "spread": ("proj",)}
+
+
+def form_check_p(closed: list[np.ndarray], replayed: list[np.ndarray]) -> float:
+    """Whether a closed form's draws follow the law of the replayed release, per world: the two-sample
+    Kolmogorov-Smirnov p-value, Bonferroni over the worlds (a deterministic release: 1 when the values
+    agree to float precision, else 0)."""
+    ps = []
+    for a, b in zip(closed, replayed, strict=True):
+        scale = max(float(np.abs(b).max()), 1e-12)
+        if b.std() <= 1e-9 * scale and a.std() <= 1e-9 * scale:  # no randomness in either
+            ps.append(1.0 if np.allclose(a, b, rtol=1e-5, atol=1e-9 * scale) else 0.0)
+        else:
+            ps.append(float(stats.ks_2samp(a, b).pvalue))
+    return min(1.0, len(ps) * min(ps))

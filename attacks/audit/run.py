@@ -88,7 +88,7 @@ def step_audit(target: TrainedModel, recipe: Recipe, windows: WindowSet, train_i
             "p_claim": res.p_claim, "power": res.power,
             "fp": res.fp, "n_neg": res.n_neg, "fn": res.fn, "n_pos": res.n_pos, "n_trials": res.n_trials,
             "n_pilot": res.n_pilot, "fast": float(res.fast), "canary_norm": res.canary_norm,
-            "statistic": res.statistic, "canary_shape": res.canary_shape}
+            "statistic": res.statistic, "canary_shape": res.canary_shape, "form_p": res.form_p}
 
 
 def gradient_pool(target: TrainedModel, windows: WindowSet, train_idx: np.ndarray, size: int, *,

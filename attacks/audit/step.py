@@ -61,7 +61,7 @@ from attacks.audit.bounds import (
     p_value_from_rates,
     verdict,
 )
-from attacks.audit.canaries import READS, SHAPES, Game, replay_reads, spread_canary, spread_coords
+from attacks.audit.canaries import READS, SHAPES, Game, form_check_p, replay_reads, spread_canary, spread_coords
 from attacks.audit.power import step_power
 from core.config import Config, require
 from defenses.base import Defense, Grads, has_closed_form, matrix_shape
@@ -87,7 +87,8 @@ class StepAuditConfig(Config):
     (the auditor's own batch of zero gradients); statistics: candidates chosen on the pilot; shapes:
     the canary shapes a replayed release is searched over (attacks/audit/canaries.py); alpha:
     1 - confidence of each bound; fast: use the defense's closed form where it has one; power_sims:
-    simulations behind the verdict's power (attacks/audit/power.py)."""
+    simulations behind the verdict's power (attacks/audit/power.py); form_check: draws per world of the
+    closed form and of replays of `release` compared at the audited coordinate (0: no check)."""
 
     n_trials: int = 1_000_000
     pilot_trials: int = 100_000
@@ -105,9 +106,11 @@ class StepAuditConfig(Config):
     alpha: float = 0.05
     fast: bool = True
     power_sims: int = 40
+    form_check: int = 100
 
     def validate(self) -> None:
         require(self.power_sims >= 1, self, "power_sims", self.power_sims, "must be >= 1")
+        require(self.form_check == 0 or self.form_check >= 20, self, "form_check", self.form_check, "0 (off) or >= 20")
         for name in ("n_trials", "pilot_trials", "slow_trials", "costly_trials", "costly_pilot"):
             v = getattr(self, name)
             require(v >= 4, self, name, v, "must be >= 4")
@@ -156,6 +159,7 @@ class StepAuditResult:
     canary_index: tuple[int, int]  # (row, column) of the matricized parameter
     canary_norm: float
     canary_shape: str  # "dirac" (one coordinate of one tensor) or "spread" (one in every tensor)
+    form_p: float | None  # the closed form against replays of release (canaries.form_check_p); None: not checked
     scores: np.ndarray  # (n_neg + n_pos,) the chosen statistic per evaluation draw, world 0 first
     included: np.ndarray  # (n_neg + n_pos,) canary in the input
 
@@ -263,15 +267,21 @@ def audit_step(defense: Defense, source: GradSource, *, config: StepAuditConfig,
             pilot.update({(shape, key): [r[key] for r in reads] for key in READS[shape]})
         chosen = _choose(pilot, cfg, defense.plan.delta)
         game = games[chosen[0][0]]
+        form_p = None
         if fast:
             evals = [_draws(defense, w, param, index, n_eval // 2, fast, generator) for w in game.worlds]
+            if cfg.form_check:  # the closed form is the formula; the row's bound must speak of the code
+                k = cfg.form_check
+                form_p = form_check_p([_draws(defense, w, param, index, k, True, generator) for w in game.worlds],
+                                      [_draws(defense, w, param, index, k, False, generator) for w in game.worlds])
         else:
             evals = [replay_reads(defense, w, game.coords, n_eval // 2, generator=generator)[chosen[0][1]]
                      for w in game.worlds]
     finally:
         defense.load_state_dict(original)
     n_pilot_used = sum(a.size for a in next(iter(pilot.values())))
-    return _decide(defense, chosen, n_pilot_used, evals, cfg, fast=fast, param=param, cell=(row, col), n_c=n_c)
+    res = _decide(defense, chosen, n_pilot_used, evals, cfg, fast=fast, param=param, cell=(row, col), n_c=n_c)
+    return dataclasses.replace(res, form_p=form_p)
 
 
 Chosen = tuple[tuple[str, str], str, float, float]  # ((shape, read), statistic, threshold, sign)
@@ -323,7 +333,7 @@ def _decide(defense: Defense, chosen: Chosen, n_pilot: int, evals: list[np.ndarr
         threshold=thr, power=power, p_claim=p_claim, gdp_normal_p=normal_p, gdp_equal_var_p=equal_var_p,
         fp=fp, n_neg=n_neg, fn=fn, n_pos=n_pos, max_certifiable=ceiling, n_trials=y.size, n_pilot=n_pilot,
         fast=fast, delta=delta, alpha=cfg.alpha, canary_param=param, canary_index=cell, canary_norm=n_c,
-        canary_shape=shape, scores=s, included=y,
+        canary_shape=shape, form_p=None, scores=s, included=y,
     )
     log.info("step audit %s: eps_lb %.3f (max %.3f, GDP %s) vs claim %s -> %s", res.defense, res.eps_lb,
              res.max_certifiable, res.eps_lb_gdp, claim, res.verdict)
