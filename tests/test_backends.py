@@ -3,6 +3,7 @@ tasks run, an absent GPU is bad input, and a CPU run keeps the cache keys it had
 from __future__ import annotations
 
 import json
+import logging
 import os
 import sys
 import time
@@ -15,8 +16,10 @@ from helpers import table
 import run_audit
 from attacks.bank import Recipe
 from core.backends import BACKENDS, BackendConfig, build_backend
+from core.backends.base import STATUS_LOGGER
 from core.device import DeviceError, resolve_device, valid_spec
 from core.errors import ConfigError, TrainingDiverged
+from core.progress import PROGRESS_LOGGER, Progress, Tick
 from defenses import DefenseSpec
 from pipeline.config import AuditConfig, RunConfig, job_key
 from targets.model import ModelConfig
@@ -50,6 +53,55 @@ def _sleep_then_touch(context: str, seconds: float) -> float:
 
 def _threads(context: None, item: int) -> tuple[int, int]:
     return torch.get_num_threads(), os.getpid()
+
+
+def _ticking(context: None, item: int) -> int:
+    """A task that reports progress (3 units) and a status line, as a bank's training does."""
+    with Progress(f"task {item}", 3) as p:
+        for _ in range(3):
+            p.advance(note="working")
+    logging.getLogger(STATUS_LOGGER).info("task %d done", item)
+    return os.getpid()
+
+
+class _Capture(logging.Handler):
+    def __init__(self) -> None:
+        super().__init__()
+        self.records: list[logging.LogRecord] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.records.append(record)
+
+
+@pytest.fixture()
+def listening():
+    """The driver listening as the CLI does on a terminal: ticks at DEBUG and status lines at INFO,
+    each caught by a handler (restored afterwards)."""
+    saved = {}
+    capture = _Capture()
+    for name, level in ((PROGRESS_LOGGER, logging.DEBUG), (STATUS_LOGGER, logging.INFO)):
+        logger = logging.getLogger(name)
+        saved[name] = (logger.level, logger.propagate)
+        logger.setLevel(level)
+        logger.propagate = False
+        logger.addHandler(capture)
+    yield capture
+    for name, (level, propagate) in saved.items():
+        logger = logging.getLogger(name)
+        logger.removeHandler(capture)
+        logger.setLevel(level)
+        logger.propagate = propagate
+
+
+def _check_forwarded(capture: _Capture, pids: list[int], items: int) -> None:
+    mine = [r for r in capture.records if not isinstance(getattr(r, "tick", None), Tick) or r.tick.desc]
+    ticks = [r.tick for r in mine if isinstance(getattr(r, "tick", None), Tick)]  # (the map's own bar aside)
+    assert {t.desc for t in ticks} == {f"task {i}" for i in range(items)}
+    assert sorted(t.done for t in ticks if t.desc == "task 0") == [0, 1, 2, 3, 3]  # start, 3 steps, end
+    senders = {r.process for r in mine}
+    assert os.getpid() not in senders and senders <= set(pids)  # the workers', shown by the driver
+    lines = sorted(r.getMessage() for r in capture.records if r.name == STATUS_LOGGER)
+    assert lines == sorted(f"task {i} done" for i in range(items))
 
 
 def test_backend_config_names_the_bad_value() -> None:
@@ -202,6 +254,26 @@ def local_ray():
              runtime_env={"env_vars": {"PYTHONPATH": os.pathsep.join([str(HERE.parent), str(HERE)])}})
     yield
     ray.shutdown()
+
+
+def test_local_workers_forward_their_progress_and_status_to_the_driver(listening) -> None:
+    backend = build_backend(BackendConfig(backend="local"))
+    try:
+        pids = backend.map(_ticking, None, [0, 1, 2], workers=2)
+    finally:
+        backend.close()  # the listener stops after the workers, so nothing they sent is lost
+    _check_forwarded(listening, pids, 3)
+
+
+@pytest.mark.slow
+@needs_ray
+def test_ray_tasks_forward_their_progress_and_status_to_the_driver(local_ray, listening) -> None:
+    backend = build_backend(BackendConfig(backend="ray"))
+    try:
+        pids = backend.map(_ticking, None, [0, 1, 2], workers=1)
+    finally:
+        backend.close()
+    _check_forwarded(listening, pids, 3)
 
 
 @pytest.mark.slow

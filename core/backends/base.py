@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import abc
 import logging
+import logging.handlers
 from collections.abc import Callable, Iterator, Sequence
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
 import torch
 
-from core.progress import Progress
+from core.progress import PROGRESS_LOGGER, Progress
 from core.tuning import tune_process
 
 if TYPE_CHECKING:  # the config lives beside the registry it names (core/backends/__init__.py)
@@ -24,14 +25,65 @@ Task = Callable[[Any, Any], Any]
 STATUS_LOGGER = "status"  # one-line phase status (the CLI shows it on stderr unless --quiet)
 
 
-def worker_setup(threads: int, levels: dict[str, int]) -> None:
+FORWARDED = (PROGRESS_LOGGER, STATUS_LOGGER)  # what a worker sends to the driver instead of printing it
+
+
+class Sink(Protocol):
+    """Where a worker puts its forwarded log records: a multiprocessing queue, or Ray's queue actor."""
+
+    def put_nowait(self, item: Any) -> None: ...
+
+
+_SINK: list[Sink] = []  # in a worker: the sink its records go to (nested tasks forward to the same one)
+
+
+def worker_setup(threads: int, levels: dict[str, int], sink: Sink | None = None) -> None:
     """A worker process's torch threads and log levels, as the driver asked (spawned and Ray workers
-    start with neither)."""
+    start with neither), and with a `sink`, its progress ticks and status lines forwarded to the
+    driver, which shows them as its own (`Forwarding`)."""
     torch.set_num_threads(max(1, int(threads)))
     tune_process()
     if not logging.getLogger().handlers:
         logging.basicConfig(level=levels.get("", logging.WARNING), format="%(levelname)s %(name)s: %(message)s")
     apply_levels(levels)
+    if sink is not None:
+        forward_to(sink)
+
+
+def forward_to(sink: Sink) -> None:
+    """Send this process's progress and status records to `sink` (once per process; a later sink
+    replaces the earlier one)."""
+    _SINK[:] = [sink]
+    for name in FORWARDED:
+        logger = logging.getLogger(name)
+        for old in [h for h in logger.handlers if isinstance(h, logging.handlers.QueueHandler)]:
+            logger.removeHandler(old)
+        logger.addHandler(logging.handlers.QueueHandler(sink))  # type: ignore[arg-type]
+        logger.propagate = False  # the driver shows it; not also this worker's stderr
+
+
+def current_sink() -> Sink | None:
+    """The sink this process forwards to (inside a worker), else None (the driver)."""
+    return _SINK[0] if _SINK else None
+
+
+def dispatch(record: logging.LogRecord) -> None:
+    """In the driver: a worker's record, handled by the driver's logger of the same name as if it had
+    been logged here (its level decides; its handlers draw the bar or print the line)."""
+    logger = logging.getLogger(record.name)
+    if logger.isEnabledFor(record.levelno):
+        logger.handle(record)
+
+
+class Redispatch(logging.Handler):
+    """A QueueListener's handler that hands each record to `dispatch`."""
+
+    def handle(self, record: logging.LogRecord) -> bool:  # type: ignore[override]
+        dispatch(record)
+        return True
+
+    def emit(self, record: logging.LogRecord) -> None:  # handle() does the work
+        dispatch(record)
 
 
 def apply_levels(levels: dict[str, int]) -> None:
@@ -51,9 +103,11 @@ def runs_inline(threads: int) -> bool:
 
 
 def log_levels() -> dict[str, int]:
-    """The driver's effective levels of the root and status loggers, for `worker_setup`."""
+    """The driver's effective levels of the root, status and progress loggers, for `worker_setup`
+    (a worker's ticks are made only where the driver draws them)."""
     return {"": logging.getLogger().getEffectiveLevel(),
-            STATUS_LOGGER: logging.getLogger(STATUS_LOGGER).getEffectiveLevel()}
+            STATUS_LOGGER: logging.getLogger(STATUS_LOGGER).getEffectiveLevel(),
+            PROGRESS_LOGGER: logging.getLogger(PROGRESS_LOGGER).getEffectiveLevel()}
 
 
 class Backend(abc.ABC):

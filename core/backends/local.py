@@ -14,11 +14,14 @@ Opacus for a DP defense's calibration: docs/architecture.md section 5), so a run
 instead of twice per job. Each map's context is pickled once to a file that every worker reads on
 its first task of that map; the items travel with the tasks. Leaving the iteration early (an
 error, Ctrl-C) terminates the pool, so nothing is orphaned and the next map starts a fresh one;
-finished tasks have already written their results to the cache.
+finished tasks have already written their results to the cache. The workers forward their
+progress ticks and status lines to the driver through one queue, which a listener thread hands to
+the driver's loggers (core/backends/base.py `forward_to`), so each model's epochs show as bars.
 """
 from __future__ import annotations
 
 import itertools
+import logging.handlers
 import multiprocessing as mp
 import pickle
 import tempfile
@@ -27,7 +30,7 @@ from multiprocessing.pool import Pool
 from pathlib import Path
 from typing import Any
 
-from core.backends.base import Backend, Task, apply_levels, log_levels, runs_inline, worker_setup
+from core.backends.base import Backend, Redispatch, Task, apply_levels, log_levels, runs_inline, worker_setup
 
 _WORKER: dict[str, Any] = {}  # in a worker: the map whose context it holds, and that context
 
@@ -51,6 +54,8 @@ class LocalBackend(Backend):
         self._pools: dict[tuple[int, int], Pool] = {}
         self._tmp: tempfile.TemporaryDirectory[str] | None = None
         self._maps = itertools.count()
+        self._listener: logging.handlers.QueueListener | None = None
+        self._queue: Any = None
 
     def __getstate__(self) -> dict[str, Any]:
         return {"cfg": self.cfg}  # a copy sent to another process starts its own pools
@@ -65,8 +70,13 @@ class LocalBackend(Backend):
     def _pool(self, workers: int, threads: int) -> Pool:
         key = (workers, threads)
         if key not in self._pools:
-            self._pools[key] = mp.get_context("spawn").Pool(workers, initializer=worker_setup,
-                                                            initargs=(threads, log_levels()))
+            ctx = mp.get_context("spawn")
+            if self._listener is None:  # the workers' ticks and status lines come back through one queue
+                self._queue = ctx.Queue()
+                self._listener = logging.handlers.QueueListener(self._queue, Redispatch())
+                self._listener.start()
+            self._pools[key] = ctx.Pool(workers, initializer=worker_setup,
+                                        initargs=(threads, log_levels(), self._queue))
         return self._pools[key]
 
     def _context_file(self, context: Any) -> Path:
@@ -105,6 +115,9 @@ class LocalBackend(Backend):
             pool.close()
             pool.join()
         self._pools.clear()
+        if self._listener is not None:  # after the workers exit: what they sent is shown first
+            self._listener.stop()
+            self._listener, self._queue = None, None
         if self._tmp is not None:
             self._tmp.cleanup()
             self._tmp = None

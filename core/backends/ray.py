@@ -7,25 +7,46 @@ object store once per map, and each task asks for `task_cpus` / `task_gpus` (a w
 them while it waits. Workers must import this project: install it on every node, and keep the
 cache (`--cache`) on a path every node sees, so that a re-run after a crash or Ctrl-C retrains
 nothing that finished. Leaving the iteration early cancels the pending tasks and their children.
+Every task, nested ones included, forwards its progress ticks and status lines to one queue actor
+that a thread of the driver drains, so a user sees each model's epochs as bars and lines of the
+driver (core/backends/base.py `forward_to`).
 """
 from __future__ import annotations
 
 import logging
 import os
+import threading
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
-from core.backends.base import Backend, Task, log_levels, worker_setup
+from core.backends.base import Backend, Task, current_sink, dispatch, log_levels, worker_setup
 from core.errors import InputError
 
 log = logging.getLogger(__name__)
 ROOT = Path(__file__).resolve().parents[2]  # this checkout: a local Ray's workers import the driver's code
 
 
-def _ray_call(task: Task, context: Any, item: Any, threads: int, levels: dict[str, int]) -> Any:
-    worker_setup(threads, levels)
+def _ray_call(task: Task, context: Any, item: Any, threads: int, levels: dict[str, int], sink: Any) -> Any:
+    worker_setup(threads, levels, sink)
     return task(context, item)
+
+
+def _drain(queue: Any, stop: threading.Event) -> None:
+    """The driver's thread: every record the workers put into Ray's queue, shown as the driver's own,
+    until `stop` is set and the queue is empty."""
+    from ray.util.queue import Empty
+
+    while True:
+        try:
+            record = queue.get(block=True, timeout=0.2)
+        except Empty:
+            if stop.is_set():  # asked to stop, and nothing left
+                return
+            continue
+        except Exception:  # noqa: BLE001 -- the queue's actor is gone (Ray shut down): nothing more comes
+            return
+        dispatch(record)
 
 
 def _import_ray() -> Any:
@@ -44,13 +65,16 @@ class RayBackend(Backend):
     def __init__(self, cfg: Any) -> None:
         super().__init__(cfg)
         self._started = False
+        self._queue: Any = None
+        self._drainer: tuple[threading.Thread, threading.Event] | None = None
 
     @classmethod
     def check(cls) -> None:
         _import_ray()
 
     def __getstate__(self) -> dict[str, Any]:
-        return {"cfg": self.cfg, "_started": False}  # a copy inside a task never shuts Ray down
+        # a copy inside a task never shuts Ray down, and forwards to the sink its worker already has
+        return {"cfg": self.cfg, "_started": False, "_queue": None, "_drainer": None}
 
     def _ray(self) -> Any:
         ray = _import_ray()
@@ -78,7 +102,8 @@ class RayBackend(Backend):
                                              max_retries=0)
         ref = ray.put(context)  # once per map: tasks receive the object, not a copy per task
         levels = log_levels()
-        index = {call.remote(task, ref, item, threads, levels): i for i, item in enumerate(items)}
+        sink = self._sink()
+        index = {call.remote(task, ref, item, threads, levels, sink): i for i, item in enumerate(items)}
         pending = list(index)
         try:
             while pending:
@@ -90,7 +115,29 @@ class RayBackend(Backend):
                 ray.cancel(r, force=True, recursive=True)
             raise
 
+    def _sink(self) -> Any:
+        """Where the tasks' records go: the sink of this worker (a nested map inside a task), else a
+        queue actor this driver drains on a thread until `close`."""
+        if (inherited := current_sink()) is not None:
+            return inherited
+        if self._queue is None:
+            from ray.util.queue import Queue
+
+            self._queue = Queue(actor_options={"num_cpus": 0})
+            stop = threading.Event()
+            thread = threading.Thread(target=_drain, args=(self._queue, stop), name="ray-progress", daemon=True)
+            thread.start()
+            self._drainer = (thread, stop)
+        return self._queue
+
     def close(self) -> None:
+        if self._drainer is not None:  # what the tasks sent is shown before Ray goes
+            thread, stop = self._drainer
+            stop.set()
+            thread.join()
+            self._drainer = None
+            self._queue.shutdown()
+            self._queue = None
         if self._started:
             _import_ray().shutdown()
             self._started = False
