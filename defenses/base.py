@@ -49,6 +49,10 @@ class Guarantee:
     sampler: str
     note: str = ""
     epsilon_pld: float | None = None  # the same composition under the PLD accountant, where one applies
+    # other readings of the same claim (name, eps): a paper's literal accounting (defenses/paper_claims.py),
+    # whole run and one step; recorded beside `epsilon`, which stays the one the verdicts use
+    readings: tuple[tuple[str, float], ...] = ()
+    step_readings: tuple[tuple[str, float], ...] = ()
 
 
     def __post_init__(self) -> None:

@@ -48,6 +48,7 @@ from defenses.base import (
     gaussian_draws,
     matrix_shape,
 )
+from defenses.paper_claims import paper_readings, paper_step_readings
 from defenses.tunable import Tunable
 
 NOISE_SHAPES = ("full", "diagonal")
@@ -256,13 +257,19 @@ class LowRankDefense(Defense):
     def guarantee(self) -> Guarantee:
         cfg: LowRankConfig = self.config
         note = (
-            f"the paper's claim: {cfg.accountant} accountant of a Poisson-subsampled Gaussian with "
-            f"sigma={self.sigma:.4g}; no per-sample clipping, a data-dependent noise subspace and "
-            "shuffled batches -- no proof covers this mechanism"
+            f"the paper's claim, reconstructed: {cfg.accountant} accountant of a Poisson-subsampled Gaussian "
+            f"with sigma={self.sigma:.4g}; no per-sample clipping, a data-dependent noise subspace and "
+            "shuffled batches -- no proof covers this mechanism; the paper's literal readings are recorded "
+            "beside it (defenses/paper_claims.py)"
         )
+        plan = self.plan
+        epochs = max(1, round(plan.steps * plan.sample_rate))  # the epoch index Algorithm 1 hands its accountant
         return Guarantee(
-            kind=CLAIMED, epsilon=self.eps_claimed, delta=self.plan.delta,
+            kind=CLAIMED, epsilon=self.eps_claimed, delta=plan.delta,
             privacy_unit="window", accountant=cfg.accountant, sampler=self.sampler, note=note,
+            readings=paper_readings(noise_multiplier=self.sigma, sample_rate=plan.sample_rate, steps=plan.steps,
+                                    epochs=epochs, delta=plan.delta),
+            step_readings=paper_step_readings(noise_multiplier=self.sigma, delta=plan.delta),
         )
 
     def per_step_claim(self) -> float | None:

@@ -152,7 +152,9 @@ def claim_measures(defense: Defense) -> list[Measure]:
     """The defense's claim as data: its guarantee's fields and its per-step epsilon."""
     g = defense.guarantee()
     return ([Measure(schema.GUARANTEE, k, getattr(g, k)) for k in GUARANTEE_FIELDS]
-            + [Measure(schema.GUARANTEE, "per_step_epsilon", defense.per_step_claim())])
+            + [Measure(schema.GUARANTEE, "per_step_epsilon", defense.per_step_claim())]
+            + [Measure(schema.GUARANTEE, f"epsilon_{name}", v) for name, v in g.readings]
+            + [Measure(schema.GUARANTEE, f"step_epsilon_{name}", v) for name, v in g.step_readings])
 
 
 def plan_measures(cfg: AuditConfig, target: TrainedModel, train_idx: np.ndarray, n_test: int) -> list[Measure]:

@@ -143,6 +143,22 @@ CATALOGUE: tuple[Column, ...] = (
     C(name="eps_claimed_pld", source=(GUARANTEE, "epsilon_pld"), kind="number", spread=False,
       description="the same claim under the PLD accountant (dp-accounting); the one-run audit tests the tighter "
                   "of the two readings"),
+    C(name="eps_claimed_printed", source=(GUARANTEE, "epsilon_printed"), kind="number", spread=False,
+      description="GANI's claim read from the paper's printed RDP formula over the run's steps "
+                  "(defenses/paper_claims.py); empty for other defenses"),
+    C(name="eps_claimed_printed_epochs", source=(GUARANTEE, "epsilon_printed_epochs"), kind="number", spread=False,
+      description="the printed formula with the epoch index as Algorithm 1 passes it to the accountant"),
+    C(name="eps_claimed_lemma", source=(GUARANTEE, "epsilon_lemma"), kind="number", spread=False,
+      description="the claim of the paper's Lemmas 4-5 and Theorem 3 read literally, at the weights' worst case"),
+    C(name="eps_step_claimed_printed", source=(GUARANTEE, "step_epsilon_printed"), kind="number", spread=False,
+      description="the printed formula for one step without subsampling: the step audit's yardstick in that reading"),
+    C(name="eps_step_claimed_lemma", source=(GUARANTEE, "step_epsilon_lemma"), kind="number", spread=False,
+      description="Lemma 4 and Theorem 3 for one step without subsampling"),
+    C(name="verdict_step_printed", source=(AUDIT_STEP, "verdict_printed"), kind="text",
+      description="the step audit's verdict against `eps_step_claimed_printed` (`violated`, else `inconclusive`: "
+                  "no power is simulated for that reading)"),
+    C(name="verdict_step_lemma", source=(AUDIT_STEP, "verdict_lemma"), kind="text",
+      description="the step audit's verdict against `eps_step_claimed_lemma`"),
     C(name="eps_step_claimed", source=STEP_CLAIM, kind="number", summary_at=50, spread=False,
       description="the per-step claim: one step's mechanism, no subsampling; the step audit's yardstick"),
     # -- the audits (sections 3-5) --

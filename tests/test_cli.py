@@ -129,8 +129,11 @@ def test_smoke_run_writes_config_first_and_every_table(tmp_path: Path, capsys, n
     sources = views().sources
     clipping = {col for col, src in sources.items() if src[0] == CLIPPING}
     tuning = {col for col, src in sources.items() if src[0] == TUNING or src == (RUN, "time_tune_s")}
-    assert clipping and tuning
-    assert {col for col, src in sources.items() if src not in numbers} == {"diverged"} | clipping | tuning
+    # ... and a paper's literal readings of its claim from a defense that has none (tests/test_paper_claims.py)
+    readings = {col for col, src in sources.items() if "_printed" in src[1] or "_lemma" in src[1]}
+    assert clipping and tuning and len(readings) == 7
+    assert {col for col, src in sources.items() if src not in numbers} == \
+        {"diverged"} | clipping | tuning | readings
     phases = {m: v for (c, m), v in numbers.items() if c == "run" and m.startswith("time_")}
     assert set(phases) == {f"time_{p}_s" for p in ("bank", "utility", "mia", "gia", "tra", "audit",
                                                    "target_training")}

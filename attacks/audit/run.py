@@ -82,13 +82,17 @@ def step_audit(target: TrainedModel, recipe: Recipe, windows: WindowSet, train_i
     step = dataclasses.replace(cfg.step, batch_size=min(cfg.step.batch_size or target.plan.batch_size,
                                                         n_pool // 2))
     res = audit_step(defense, pool, config=step, generator=torch_gen(recipe.seed, "audit", "step"))
+    # the verdict against each other reading of the per-step claim (a paper's literal accounting):
+    # `violated` needs no power; short of it, no power was simulated for that reading, so `inconclusive`
+    readings = {f"verdict_{name}": verdict(res.eps_lb, eps, res.max_certifiable, power=None)
+                for name, eps in defense.guarantee().step_readings}
     return {"eps_lb": res.eps_lb, "eps_lb_gdp": res.eps_lb_gdp, "mu_lb": res.mu_lb,
             "gdp_normal_p": res.gdp_normal_p, "gdp_equal_var_p": res.gdp_equal_var_p,
             "eps_claimed": res.eps_claimed, "verdict": res.verdict, "max_certifiable": res.max_certifiable,
             "p_claim": res.p_claim, "power": res.power,
             "fp": res.fp, "n_neg": res.n_neg, "fn": res.fn, "n_pos": res.n_pos, "n_trials": res.n_trials,
             "n_pilot": res.n_pilot, "fast": float(res.fast), "canary_norm": res.canary_norm,
-            "statistic": res.statistic, "canary_shape": res.canary_shape, "form_p": res.form_p}
+            "statistic": res.statistic, "canary_shape": res.canary_shape, "form_p": res.form_p, **readings}
 
 
 def gradient_pool(target: TrainedModel, windows: WindowSet, train_idx: np.ndarray, size: int, *,
