@@ -35,7 +35,8 @@ def test_the_printed_formula_matches_its_direct_evaluation(sigma: float, q: floa
 def test_the_lemma_closed_form_is_the_minimum_over_orders(sigma: float, q: float, steps: int) -> None:
     alphas = 1 + np.geomspace(1e-4, 1e4, 400_001)
     grid = (steps * q**2 * alphas / (2 * sigma**2) + math.log(1e5) / (alphas - 1)).min()
-    assert lemma_epsilon(noise_multiplier=sigma, sample_rate=q, steps=steps, delta=1e-5) == pytest.approx(grid, rel=1e-6)
+    got = lemma_epsilon(noise_multiplier=sigma, sample_rate=q, steps=steps, delta=1e-5)
+    assert got == pytest.approx(grid, rel=1e-6)
 
 
 def test_readings_fall_with_fewer_compositions_and_more_noise() -> None:
