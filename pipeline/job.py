@@ -178,8 +178,8 @@ def sampling_measures(target: TrainedModel) -> list[Measure]:
     says it is* (`Guarantee.sampler`), so that shuffled batches accounted as Poisson are tested as
     Poisson, and fail the spread test: a shuffle's batch sizes are fixed, Poisson's vary with variance
     N q (1 - q). The spread test is Pearson's: X = sum_t (b_t - N q)^2 / (N q (1 - q)) is chi-square
-    with T degrees of freedom under the claim, and `inclusion_dispersion_p` is its lower tail (too
-    little spread). Nothing for a model trained before the history recorded them."""
+    with T degrees of freedom under the claim, and `inclusion_dispersion_p` is its two-sided p-value
+    (too little spread, or too much). Nothing for a model trained before the history recorded them."""
     h = target.history
     if not h or any("steps" not in e for e in h):
         return []
@@ -193,7 +193,9 @@ def sampling_measures(target: TrainedModel) -> list[Measure]:
     if poisson and steps and 0 < q < 1 and all("sampled_sq" in e for e in h):
         sq = sum(int(e["sampled_sq"]) for e in h)
         x = (sq - 2 * n * q * drawn + steps * (n * q) ** 2) / (n * q * (1 - q))  # sum_t (b_t - Nq)^2 / var
-        spread = float(stats.chi2.cdf(x, steps))
+        # two-sided: a shuffle's fixed batches give too little spread, and its short or empty batches at the
+        # end of an epoch (the plan's steps do not divide the data) too much; Poisson at q gives neither
+        spread = float(min(1.0, 2 * min(stats.chi2.cdf(x, steps), stats.chi2.sf(x, steps))))
     return [Measure(schema.RUN, "steps_run", float(steps)),
             Measure(schema.RUN, "inclusion_rate", drawn / trials if trials else float("nan")),
             Measure(schema.RUN, "inclusion_p", p),

@@ -148,7 +148,7 @@ def plan_failures(row: dict[str, Cell]) -> list[str]:
                    "bound speaks of the formula, not of the code that trained the target")
     spread = row.get("inclusion_dispersion_p")
     if isinstance(spread, int | float) and spread < INCLUSION_P:
-        out.append(f"the target's batch sizes vary less than Poisson sampling at the plan's q would make them "
+        out.append(f"the target's batch sizes do not vary as Poisson sampling at the plan's q would make them "
                    f"(dispersion p = {spread:.2g}): batches were not drawn as the accountant assumes")
     return out
 

@@ -344,9 +344,9 @@ CATALOGUE: tuple[Column, ...] = (
       description="the exact binomial test of `inclusion_rate` against the plan's q (Poisson samplers); the gate "
                   "fails a row below 0.001"),
     C(name="inclusion_dispersion_p", source=(RUN, "inclusion_dispersion_p"), kind="number",
-      description="Pearson's test that the target's batch sizes vary as Poisson sampling at q makes them (lower "
-                  "tail: too little spread, as fixed-size shuffled batches have), where the sampler or the claim "
-                  "is Poisson; the gate fails a row below 0.001"),
+      description="Pearson's two-sided test that the target's batch sizes vary as Poisson sampling at q makes "
+                  "them (a shuffle's fixed batches vary too little, its short last batches too much), where the "
+                  "sampler or the claim is Poisson; the gate fails a row below 0.001"),
     C(name="diverged", source=DIVERGED, kind="text", summary_at=370, status_at=130,
       description="empty unless a training of the row diverged: which model, at which epoch and step (section 11)"),
 )

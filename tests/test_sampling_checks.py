@@ -41,6 +41,10 @@ def test_a_training_records_its_steps_and_draws_and_passes_its_own_plan(name: st
                                                 for e in m.history])
         spread = {x.metric: x.value for x in sampling_measures(fixed)}
         assert spread["inclusion_p"] == got["inclusion_p"] and spread["inclusion_dispersion_p"] < 1e-6
+        # ... and so do batches alternating between twice the mean and none (too much spread)
+        lumpy = dataclasses.replace(m, history=[{**e, "sampled_sq": 2 * e["sampled"] ** 2 / e["steps"]}
+                                                for e in m.history])
+        assert {x.metric: x.value for x in sampling_measures(lumpy)}["inclusion_dispersion_p"] < 1e-6
 
 
 def base_of(row: dict) -> dict:
@@ -56,7 +60,7 @@ def test_the_gate_fails_a_row_that_skipped_steps_or_sampled_at_another_rate() ->
     assert "ran 90 of its 100 planned steps" in plan_failures(short)[0]
     assert "not the plan's q" in plan_failures(fast)[0]
     flat = {**ok, "inclusion_dispersion_p": 1e-12}
-    assert "vary less than Poisson sampling" in plan_failures(flat)[0] and not check([flat], base_of(flat)).passed
+    assert "do not vary as Poisson sampling" in plan_failures(flat)[0] and not check([flat], base_of(flat)).passed
     assert plan_failures({**ok, "inclusion_dispersion_p": 0.3}) == []
     base = base_of(ok)
     assert check([ok], base).passed and not check([short], base).passed and not check([fast], base).passed

@@ -87,7 +87,7 @@ def test_shuffled_batches_accounted_as_poisson_fail_the_sampling_check_and_the_t
     assert got[bug]["inclusion_p"] > 1e-3  # the mean rate is q: the rate test alone would pass it
     assert got[bug]["inclusion_dispersion_p"] < 1e-6 < got[twin]["inclusion_dispersion_p"]
     row = {"defense": bug, "eps_target": 1.0, **got[bug]}
-    assert any("vary less than Poisson" in f for f in plan_failures(row))
+    assert any("do not vary as Poisson" in f for f in plan_failures(row))
     assert plan_failures({**row, **got[twin]}) == []
 
 
