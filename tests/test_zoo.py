@@ -51,7 +51,11 @@ def test_every_zoo_file_is_a_bug_with_its_twin_and_the_same_claim() -> None:
         assert b.guarantee().epsilon == t.guarantee().epsilon and b.per_step_claim() == t.per_step_claim()
 
 
-@pytest.mark.parametrize("stem", sorted(CAUGHT))
+# two in the fast tier (one per kind of search), the rest in the slow one: each replays its release ~2,000 times
+FAST = {"noise_on_sum", "per_tensor_clip"}
+
+
+@pytest.mark.parametrize("stem", [s if s in FAST else pytest.param(s, marks=pytest.mark.slow) for s in sorted(CAUGHT)])
 def test_the_step_audit_refutes_the_bugs_it_can_see_and_never_a_twin(stem: str) -> None:
     catalog, bug, twin = pair(stem)
     g = torch.Generator().manual_seed(0)
