@@ -44,8 +44,8 @@ def _drain(queue: Any, stop: threading.Event) -> None:
             if stop.is_set():  # asked to stop, and nothing left
                 return
             continue
-        except Exception:  # noqa: BLE001 -- the queue's actor is gone (Ray shut down): nothing more comes
-            return
+        except BaseException:  # noqa: BLE001 -- the queue's actor is gone (Ray shut down, which raises
+            return  # SystemExit in this thread): nothing more comes
         dispatch(record)
 
 
