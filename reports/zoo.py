@@ -58,6 +58,6 @@ def zoo_block(table: list[dict[str, Cell]], source: str, *, stale: bool) -> str:
              markdown_table(HEAD, body).rstrip("\n"), "",
              f"{n_bugs} of {len(pairs)} bugs caught; {n_twins} of {len(pairs)} twins flagged."]
     if stale:
-        lines += ["", "The folder's settings differ from what its command gives today (results/README.md): "
-                  "re-run it to measure today's code."]
+        lines += ["", "The folder's settings differ from what its command gives today, or cannot be compared with "
+                  "it (results/README.md says which and why): re-run it to measure today's code."]
     return "\n".join(lines) + "\n"
