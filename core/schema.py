@@ -16,6 +16,7 @@ CLIPPING = "clipping"  # how much per-row clipping shortened the bank's steps (m
 GUARANTEE = "guarantee"  # the defense's claim, as data
 RUN = "run"  # bookkeeping of one job: model size, steps, wall time, cache use
 MIA_BEST = "mia.best"  # the headline membership attack of a row
+MIA_SEEDS = "mia.seeds"  # the headline attack's recording scores pooled over a row's seeds
 MEMORISATION = "memorisation"  # the target's loss on its training recordings against others' (attacks/mia)
 GIA = "gia"  # family-level gradient-inversion numbers (chance level)
 GIA_BEST = "gia.best"  # the headline gradient-inversion attack of a row

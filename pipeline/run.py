@@ -19,6 +19,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from attacks.mia.seeds import pool_seeds
 from core.arrays import load_arrays, save_arrays
 from core.backends import BACKENDS, build_backend
 from core.cache import Cache
@@ -26,6 +27,8 @@ from core.device import resolve_device
 from core.errors import ConfigError, InputError
 from core.io import atomic_write_text
 from core.results import Row, read_rows, write_rows
+from core.schema import ARRAY_MIA_SCORES, MIA_SEEDS
+from core.seeds import np_rng
 from defenses import BUILTIN
 from pipeline.config import AuditConfig, from_dict, gate_digest, jobs, load_profile, migrate_saved, run_digest
 from pipeline.job import job_splits, run_job
@@ -103,10 +106,29 @@ def run_all(cfg: AuditConfig, windows: WindowSet, *, cache: Cache,
         backend.close()
     rows: list[Row] = []
     arrays: Arrays = {}
+    by_row: dict[tuple[str, float | None], list[dict[str, Any]]] = {}
     for i, (name, eps, _) in enumerate(todo):
         rows += results[i][0]
         arrays.setdefault((name, eps), results[i][1])
+        by_row.setdefault((name, eps), []).append(results[i][1])
+    for (name, eps), seed_arrays in by_row.items():
+        rows += seed_pool_rows(cfg, name, eps, seed_arrays)
     return rows, arrays
+
+
+def seed_pool_rows(cfg: AuditConfig, name: str, eps: float | None, seed_arrays: list[dict[str, Any]]) -> list[Row]:
+    """The headline MIA pooled over a row's seeds (attacks/mia/seeds.py), as rows of the first seed;
+    none for one seed, or when some seed kept no recording-level scores."""
+    runs = [a.get(ARRAY_MIA_SCORES) for a in seed_arrays]
+    if len(runs) < 2 or not all(runs):
+        return []
+    try:
+        pooled = pool_seeds(runs, n_boot=cfg.mia.n_boot, rng=np_rng(cfg.run.seed, "mia-seeds", name, str(eps)))
+    except ValueError as exc:
+        log.warning("%s eps=%s: the MIA scores of its seeds cannot be pooled (%s)", name, eps, exc)
+        return []
+    return [Row(defense=name, eps_target=eps, seed=cfg.run.seed, component=MIA_SEEDS, metric=k, value=v,
+                level="recording") for k, v in pooled.items()]
 
 
 def write_results(out: Path, rows: list[Row], arrays: Arrays) -> None:

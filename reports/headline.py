@@ -64,6 +64,9 @@ def headline_cells(row: dict[str, Cell]) -> list[str]:
         mia = "--" if row.get("mia_auc") is None else (
             f"{row.get('mia_attack')} {_pm(row, 'mia_auc', 3)}{_interval(row, 'mia_auc', 3)}, "
             f"{count(row.get('mia_nonmembers'))}")
+        if isinstance(row.get("mia_auc_seeds"), float):  # several seeds: their targets pooled, one interval
+            mia = (f"{row.get('mia_attack')} {_num(row['mia_auc_seeds'], 3)}{_interval(row, 'mia_auc_seeds', 3)}, "
+                   f"{count(row.get('mia_seeds_nonmembers'))}, {count(row.get('seeds'))} seeds pooled")
         spread = "--" if row.get("mia_auc_target_mean") is None else (
             f"{_pm(row, 'mia_auc_target_mean', 3)} ({_num(row.get('mia_auc_target_min'), 3)}-"
             f"{_num(row.get('mia_auc_target_max'), 3)})")

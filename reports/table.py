@@ -55,7 +55,8 @@ def build_table(rows: list[Row]) -> list[dict[str, Cell]]:
             vals = [v for v in groups[key].get(col, [])
                     if v is not None and not (isinstance(v, float) and math.isnan(v))]
             out[col] = _mean(vals)
-            if len(seeds[key]) > 1 and vals and all(isinstance(v, int | float) for v in vals):
+            # a number measured once over all seeds (e.g. pooled over them) has no spread
+            if len(seeds[key]) > 1 and len(vals) > 1 and all(isinstance(v, int | float) for v in vals):
                 m = float(sum(vals)) / len(vals)
                 out[col + "_std"] = math.sqrt(sum((v - m) ** 2 for v in vals) / max(len(vals) - 1, 1))
         table.append(out)

@@ -1,0 +1,86 @@
+"""The headline MIA pooled over a row's seeds (attacks/mia/seeds.py, pipeline.run.seed_pool_rows)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from attacks.mia.seeds import pool_seeds
+from attacks.stats import auc, rate_intervals
+from core.results import Row
+from core.schema import ARRAY_MIA_SCORES, MIA_SEEDS
+from pipeline.run import seed_pool_rows
+from reports.table import build_table
+
+
+def scores(rng: np.random.Generator, *, shift: float, targets: int = 4, recordings: int = 40) -> dict:
+    """One seed's `recording_scores`: every target scores every recording, half of them members."""
+    t = np.repeat(np.arange(targets), recordings)  # (targets * recordings,)
+    r = np.tile(np.arange(recordings), targets)  # (targets * recordings,)
+    member = np.concatenate([rng.permutation(recordings) < recordings // 2 for _ in range(targets)])
+    s = rng.normal(size=t.size) + shift * member
+    return {"target": t, "recording": r, "member": member, "subject": ["s"] * t.size,
+            "scores": {"lira_rec": s, "loss": -s}, "headline": "lira_rec"}
+
+
+def test_the_pooled_auc_is_that_of_every_seeds_scores_together():
+    rng = np.random.default_rng(0)
+    runs = [scores(rng, shift=1.0) for _ in range(3)]
+    runs[1]["scores"]["lira_rec"][:5] = np.nan  # a pair the attack did not score is left out
+    out = pool_seeds(runs, rng=np.random.default_rng(1), n_boot=200)
+    keep = [np.isfinite(r["scores"]["lira_rec"]) for r in runs]
+    s = np.concatenate([r["scores"]["lira_rec"][k] for r, k in zip(runs, keep, strict=True)])
+    y = np.concatenate([r["member"][k] for r, k in zip(runs, keep, strict=True)])
+    assert out["auc"] == pytest.approx(auc(s, y))
+    assert out["n_models"] == 12 and out["n_seeds"] == 3 and out["n_nonmembers"] == (~y).sum()
+    assert out["seed_auc_min"] <= out["auc"] <= out["seed_auc_max"]
+    assert out["auc_lo"] < out["auc"] < out["auc_hi"]
+    assert out["attack"] == "lira_rec"
+    assert out["tpr_1pct_lo"] <= out["tpr_1pct"] <= out["tpr_1pct_hi"]
+
+
+def test_pooling_three_seeds_narrows_the_interval_by_about_root_three():
+    rng = np.random.default_rng(2)
+    runs = [scores(rng, shift=0.8) for _ in range(3)]
+    first = runs[0]
+    s, y = first["scores"]["lira_rec"], first["member"]
+    one = rate_intervals(s, y, np.zeros_like(y), first["recording"], fprs=(0.01,), n_boot=400,
+                         rng=np.random.default_rng(3), clusters=first["target"])["auc"]
+    three = pool_seeds(runs, rng=np.random.default_rng(3), n_boot=400)
+    assert three["auc_hi"] - three["auc_lo"] < 0.8 * (one[1] - one[0])
+
+
+def test_without_signal_the_pooled_interval_holds_chance():
+    """Null test: 40 experiments of 3 seeds without signal; the 95 % interval misses 0.5 at most 5 times."""
+    misses = 0
+    for k in range(40):
+        rng = np.random.default_rng([7, k])
+        out = pool_seeds([scores(rng, shift=0.0) for _ in range(3)], rng=rng, n_boot=200)
+        misses += not out["auc_lo"] <= 0.5 <= out["auc_hi"]
+    assert misses <= 5
+
+
+def test_one_run_or_one_class_is_refused():
+    rng = np.random.default_rng(4)
+    with pytest.raises(ValueError, match=">= 2 runs"):
+        pool_seeds([scores(rng, shift=1.0)], rng=rng)
+    run = scores(rng, shift=1.0)
+    run["member"] = np.ones_like(run["member"])
+    with pytest.raises(ValueError, match="one class"):
+        pool_seeds([run, run], rng=rng)
+
+
+def test_a_row_of_several_seeds_gets_one_pooled_reading_without_a_spread():
+    from pipeline.config import from_dict, load_profile
+
+    cfg = from_dict(load_profile("smoke"))
+    rng = np.random.default_rng(5)
+    arrays = [{ARRAY_MIA_SCORES: scores(rng, shift=1.0)} for _ in range(3)]
+    assert seed_pool_rows(cfg, "none", None, arrays[:1]) == []  # one seed: nothing to pool
+    assert seed_pool_rows(cfg, "none", None, [arrays[0], {}]) == []  # a seed without scores: nothing
+    rows = seed_pool_rows(cfg, "none", None, arrays)
+    assert {r.component for r in rows} == {MIA_SEEDS} and {r.seed for r in rows} == {cfg.run.seed}
+    per_seed = [Row(defense="none", eps_target=None, seed=s, component="mia.best", metric="auc", value=0.7 + 0.01 * s,
+                    level="recording") for s in range(3)]
+    table = build_table(per_seed + rows)
+    assert table[0]["seeds"] == 3 and "mia_auc_std" in table[0]
+    assert isinstance(table[0]["mia_auc_seeds"], float) and "mia_auc_seeds_std" not in table[0]
