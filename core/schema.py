@@ -22,6 +22,7 @@ GIA = "gia"  # family-level gradient-inversion numbers (chance level)
 GIA_BEST = "gia.best"  # the headline gradient-inversion attack of a row
 TRA = "tra"  # trajectory recovery headline numbers
 TRA_DETAIL = "tra.detail"  # every trajectory-recovery scalar
+TRA_SEEDS = "tra.seeds"  # the calibrated trajectory scores pooled over a row's seeds
 AUDIT_STEP = "audit.step"  # the step-level audit
 AUDIT_ONERUN = "audit.onerun"  # the one-run audit
 TUNING = "tuning"  # public-data tuning of the job's defense (pipeline/tune.py)
@@ -65,6 +66,7 @@ ARRAY_ROC = "roc"  # {(attack, level): (fpr, tpr)}
 ARRAY_GIA = "gia_example"  # {"x_hat": (6, T), "x": (6, T)}
 ARRAY_TRAJECTORY = "trajectory"  # a held-out recording: truth, prediction, naive
 ARRAY_TRA = "tra_example"  # a recovered segment with its gaps
+ARRAY_TRA_SCORES = "tra_scores"  # per segment: calibrated score, member flag, subject, target game
 ARRAY_MIA_SCORES = "mia_scores"  # per (target, recording): member flag, subject, every attack's score
 
 # the guarantee kinds a defense reports (defenses/base.py, Guarantee.kind)

@@ -19,7 +19,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from attacks.mia.seeds import pool_seeds
+from attacks.mia.seeds import pool_seeds as pool_mia_seeds
+from attacks.tra.evaluate import pool_seeds as pool_tra_seeds
 from core.arrays import load_arrays, save_arrays
 from core.backends import BACKENDS, build_backend
 from core.cache import Cache
@@ -27,7 +28,7 @@ from core.device import resolve_device
 from core.errors import ConfigError, InputError
 from core.io import atomic_write_text
 from core.results import Row, read_rows, write_rows
-from core.schema import ARRAY_MIA_SCORES, MIA_SEEDS
+from core.schema import ARRAY_MIA_SCORES, ARRAY_TRA_SCORES, MIA_SEEDS, TRA_SEEDS
 from core.seeds import np_rng
 from defenses import BUILTIN
 from pipeline.config import AuditConfig, from_dict, gate_digest, jobs, load_profile, migrate_saved, run_digest
@@ -116,19 +117,26 @@ def run_all(cfg: AuditConfig, windows: WindowSet, *, cache: Cache,
     return rows, arrays
 
 
+# what a row of several seeds pools: (the plot array each seed saves, the pooled rows' component, how)
+SEED_POOLS = ((ARRAY_MIA_SCORES, MIA_SEEDS, pool_mia_seeds), (ARRAY_TRA_SCORES, TRA_SEEDS, pool_tra_seeds))
+
+
 def seed_pool_rows(cfg: AuditConfig, name: str, eps: float | None, seed_arrays: list[dict[str, Any]]) -> list[Row]:
-    """The headline MIA pooled over a row's seeds (attacks/mia/seeds.py), as rows of the first seed;
-    none for one seed, or when some seed kept no recording-level scores."""
-    runs = [a.get(ARRAY_MIA_SCORES) for a in seed_arrays]
-    if len(runs) < 2 or not all(runs):
-        return []
-    try:
-        pooled = pool_seeds(runs, n_boot=cfg.mia.n_boot, rng=np_rng(cfg.run.seed, "mia-seeds", name, str(eps)))
-    except ValueError as exc:
-        log.warning("%s eps=%s: the MIA scores of its seeds cannot be pooled (%s)", name, eps, exc)
-        return []
-    return [Row(defense=name, eps_target=eps, seed=cfg.run.seed, component=MIA_SEEDS, metric=k, value=v,
-                level="recording") for k, v in pooled.items()]
+    """The headline MIA and the calibrated TRA pooled over a row's seeds (attacks/seeds.py), as rows of
+    the first seed; none for one seed, or for a family some seed kept no scores of."""
+    out: list[Row] = []
+    for key, component, pool in SEED_POOLS:
+        runs = [a.get(key) for a in seed_arrays]
+        if len(runs) < 2 or not all(r is not None and len(r) for r in runs):
+            continue
+        try:
+            pooled = pool(runs, n_boot=cfg.mia.n_boot, rng=np_rng(cfg.run.seed, "seeds", component, name, str(eps)))
+        except ValueError as exc:
+            log.warning("%s eps=%s: the %s scores of its seeds cannot be pooled (%s)", name, eps, component, exc)
+            continue
+        out += [Row(defense=name, eps_target=eps, seed=cfg.run.seed, component=component, metric=k, value=v)
+                for k, v in pooled.items()]
+    return out
 
 
 def write_results(out: Path, rows: list[Row], arrays: Arrays) -> None:

@@ -75,6 +75,9 @@ def headline_cells(row: dict[str, Cell]) -> list[str]:
             f"{_pm(row, 'gia_success', 1, 100)}{_interval(row, 'gia_success', 1, 100)} of {count(row.get('gia_n'))}")
         tra = "--" if row.get("tra_auc") is None else (
             f"{_pm(row, 'tra_auc', 3)}{_interval(row, 'tra_auc', 3)}, {count(row.get('tra_n'))}")
+        if isinstance(row.get("tra_auc_seeds"), float):  # several seeds: their games pooled, one interval
+            tra = (f"{_num(row['tra_auc_seeds'], 3)}{_interval(row, 'tra_auc_seeds', 3)}, "
+                   f"{count(row.get('seeds'))} seeds pooled")
         ate = "--" if row.get("ate") is None else f"{_pm(row, 'ate', 2)} ({_num(row.get('ate_sd'), 2)})"
         tail = [mia, spread, mem, gia, tra, ate, _num(row.get("ate_naive"), 2)]
     claim = "--" if row.get("eps_claimed") in (None, "inf") else (

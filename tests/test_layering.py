@@ -31,7 +31,7 @@ ALLOWED = {
 }
 PROJECT = set(ALLOWED) | {"run_audit"}
 FAMILIES = ("mia", "gia", "tra", "audit")
-SHARED = {"attacks", "attacks.bank", "attacks.stats"}  # what every family may import at the top level
+SHARED = {"attacks", "attacks.bank", "attacks.seeds", "attacks.stats"}  # what every family may import at the top level
 PLUGINS = {  # package -> the registry whose keys name its plug-in modules
     "defenses": set(DEFENSES),
     "attacks.mia": set(MIA_ATTACKS),
@@ -103,7 +103,7 @@ def test_a_family_imports_no_other_family(family: str) -> None:
 
 def test_attacks_top_level_holds_only_the_shared_modules() -> None:
     top = sorted(p.stem for p in (ROOT / "attacks").glob("*.py") if p.stem != "__init__")
-    assert top == ["bank", "stats"], top
+    assert top == ["bank", "seeds", "stats"], top
     folders = sorted(p.name for p in (ROOT / "attacks").iterdir() if p.is_dir() and p.name != "__pycache__")
     assert folders == sorted(FAMILIES), folders
 

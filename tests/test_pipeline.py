@@ -104,7 +104,8 @@ def test_clip_norm_bounds_a_per_sample_contribution() -> None:
 
 def test_family_results_use_schema_components() -> None:
     # the component names a family may emit are those of core/schema.py
-    fixed = {schema.MIA_BEST, schema.MIA_SEEDS, schema.MEMORISATION, schema.GIA, schema.GIA_BEST, schema.TRA, schema.TRA_DETAIL,
+    fixed = {schema.MIA_BEST, schema.MIA_SEEDS, schema.MEMORISATION, schema.GIA, schema.GIA_BEST, schema.TRA,
+             schema.TRA_DETAIL, schema.TRA_SEEDS,
              schema.AUDIT_STEP, schema.AUDIT_ONERUN}
     assert schema.mia_component("lira", "pooled", "recording") == "mia.lira.pooled.recording"
     assert schema.gia_component("invertgrad", "final") == "gia.invertgrad.final"

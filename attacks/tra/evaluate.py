@@ -28,6 +28,7 @@ from collections.abc import Callable, Iterable, Sequence
 
 import numpy as np
 
+from attacks.seeds import part, pool_parts
 from attacks.stats import auc, cluster_binomial_interval, cluster_mean_interval, mcnemar_exact, rate_intervals
 from attacks.tra.game import Predictor, Segment, TraConfig, attack_segment, draw_segments, eval_frames, gap_mask
 from targets.data.recording import WINDOW, Recording
@@ -135,6 +136,27 @@ def run_game(recordings: list[Recording] | tuple[Recording, ...], predict: Predi
                      pairs=tuple(pairs), example=example, report_prior=rp, success_radius_m=cfg.success_radius_m)
 
 
+def pair_scores(games: Sequence[TraResult], recordings: Sequence[Recording]) -> dict[str, np.ndarray]:
+    """The calibrated scores of every game, members then non-members of each: score (2P,), member
+    (2P,), subject (2P,) of the pair (both segments of a pair share it) and target (2P,), the game's
+    index. NaN scores (no reference model) are kept; what `pool_games` and the pool over seeds read."""
+    subject = np.array([recordings[m.rec].subject for g in games for m, _ in g.pairs])  # (P,)
+    target = np.concatenate([np.full(len(g.pairs), i) for i, g in enumerate(games)])  # (P,)
+    n = subject.size
+    return {"score": np.r_[np.concatenate([g.score_member for g in games]),
+                           np.concatenate([g.score_nonmember for g in games])],
+            "member": np.r_[np.ones(n, bool), np.zeros(n, bool)], "subject": np.r_[subject, subject],
+            "target": np.r_[target, target]}
+
+
+def pool_seeds(runs: Sequence[dict[str, np.ndarray]], *, rng: np.random.Generator, n_boot: int = 1000,
+               alpha: float = 0.05) -> dict[str, float]:
+    """The calibrated trajectory AUC of several seeds' `pair_scores` pooled (attacks.seeds.pool_parts:
+    (seed, target) models, then subjects); no TPR at low FPR, which a few hundred pairs cannot resolve."""
+    parts = [part(r["score"], r["member"], r["subject"], r["target"], i) for i, r in enumerate(runs)]
+    return pool_parts(parts, rng=rng, n_boot=n_boot, alpha=alpha, fprs=())
+
+
 def pool_games(games: Sequence[TraResult], recordings: Sequence[Recording], cfg: TraConfig,
                rng: np.random.Generator) -> dict[str, float]:
     """Pooled statistics of the games of several targets, with n and 95% intervals (see the module doc)."""
@@ -157,15 +179,12 @@ def pool_games(games: Sequence[TraResult], recordings: Sequence[Recording], cfg:
     out.update(discordant_member=float(b), discordant_nonmember=float(c), tra_p=mcnemar_exact(b, c))
     r_star = float(np.median(eo))
     out["tra_advantage_calibrated"] = float(np.mean(em <= r_star)) - 0.5
-    s_m = np.concatenate([g.score_member for g in games])
-    s_o = np.concatenate([g.score_nonmember for g in games])
-    ok_m, ok_o = np.isfinite(s_m), np.isfinite(s_o)
-    if ok_m.any() and ok_o.any():
-        scores = np.r_[s_m[ok_m], s_o[ok_o]]
-        labels = np.r_[np.ones(ok_m.sum(), bool), np.zeros(ok_o.sum(), bool)]
-        groups = np.r_[subject[ok_m], subject[ok_o]]
-        target = np.concatenate([np.full(len(g.pairs), i) for i, g in enumerate(games)])  # (pairs,)
-        clusters = np.r_[target[ok_m], target[ok_o]] if len(games) > 1 else None
+    paired = pair_scores(games, recordings)
+    ok = np.isfinite(paired["score"])
+    labels = paired["member"][ok]
+    if labels.any() and not labels.all():
+        scores, groups = paired["score"][ok], paired["subject"][ok]
+        clusters = paired["target"][ok] if len(games) > 1 else None
         out["tra_auc"] = auc(scores, labels)
         iv = rate_intervals(scores, labels, scores >= np.median(scores), groups, fprs=(), n_boot=cfg.n_boot, rng=rng,
                             clusters=clusters)

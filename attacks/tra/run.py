@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from attacks.bank import Bank, FamilyResult
-from attacks.tra.evaluate import pool_games, run_game
+from attacks.tra.evaluate import pair_scores, pool_games, run_game
 from attacks.tra.game import TraConfig
 from core import schema
 from core.results import Measure
@@ -53,4 +53,5 @@ def run_family(bank: Bank, cfg: TraConfig) -> FamilyResult:
     found = pool_games(games, recs, cfg, np_rng(bank.recipe.seed, "tra", "boot"))
     out = [Measure(schema.TRA, k, found[f"tra_{k}" if f"tra_{k}" in found else k]) for k in HEADLINE]
     out += [Measure(schema.TRA_DETAIL, k, v) for k, v in found.items()]
-    return FamilyResult(out, {schema.ARRAY_TRA: games[0].example})
+    return FamilyResult(out, {schema.ARRAY_TRA: games[0].example,
+                              schema.ARRAY_TRA_SCORES: pair_scores(games, recs)})

@@ -1,4 +1,5 @@
-"""The headline MIA pooled over a row's seeds (attacks/mia/seeds.py, pipeline.run.seed_pool_rows)."""
+"""Scores pooled over a row's seeds: the headline MIA (attacks/mia/seeds.py), the calibrated TRA
+(attacks/tra/evaluate.py) and the pipeline's pooled rows (pipeline.run.seed_pool_rows)."""
 from __future__ import annotations
 
 import numpy as np
@@ -7,7 +8,8 @@ import pytest
 from attacks.mia.seeds import pool_seeds
 from attacks.stats import auc, rate_intervals
 from core.results import Row
-from core.schema import ARRAY_MIA_SCORES, MIA_SEEDS
+from attacks.tra.evaluate import pool_seeds as pool_tra_seeds
+from core.schema import ARRAY_MIA_SCORES, ARRAY_TRA_SCORES, MIA_SEEDS, TRA_SEEDS
 from pipeline.run import seed_pool_rows
 from reports.table import build_table
 
@@ -69,18 +71,44 @@ def test_one_run_or_one_class_is_refused():
         pool_seeds([run, run], rng=rng)
 
 
-def test_a_row_of_several_seeds_gets_one_pooled_reading_without_a_spread():
+def tra_scores(rng: np.random.Generator, *, shift: float, targets: int = 3, pairs: int = 30) -> dict:
+    """One seed's `pair_scores` (attacks/tra/evaluate.py): every game's members, then its non-members."""
+    n = targets * pairs
+    subject = np.array([f"s{k % 6}" for k in range(n)])
+    target = np.repeat(np.arange(targets), pairs)
+    score = np.r_[rng.normal(size=n) + shift, rng.normal(size=n)]
+    score[3] = np.nan  # a segment without a reference model is left out
+    return {"score": score, "member": np.r_[np.ones(n, bool), np.zeros(n, bool)],
+            "subject": np.r_[subject, subject], "target": np.r_[target, target]}
+
+
+def test_the_pooled_trajectory_auc_is_that_of_every_seeds_games_together():
+    rng = np.random.default_rng(8)
+    runs = [tra_scores(rng, shift=0.7) for _ in range(3)]
+    out = pool_tra_seeds(runs, rng=np.random.default_rng(9), n_boot=300)
+    s = np.concatenate([r["score"] for r in runs])
+    y = np.concatenate([r["member"] for r in runs])
+    ok = np.isfinite(s)
+    assert out["auc"] == pytest.approx(auc(s[ok], y[ok]))
+    assert out["n_models"] == 9 and out["auc_lo"] < out["auc"] < out["auc_hi"]
+    assert "tpr_1pct" not in out  # a few hundred pairs resolve no low FPR
+
+
+def test_a_row_of_several_seeds_gets_one_pooled_reading_per_family_without_a_spread():
     from pipeline.config import from_dict, load_profile
 
     cfg = from_dict(load_profile("smoke"))
     rng = np.random.default_rng(5)
-    arrays = [{ARRAY_MIA_SCORES: scores(rng, shift=1.0)} for _ in range(3)]
+    arrays = [{ARRAY_MIA_SCORES: scores(rng, shift=1.0), ARRAY_TRA_SCORES: tra_scores(rng, shift=0.5)}
+              for _ in range(3)]
     assert seed_pool_rows(cfg, "none", None, arrays[:1]) == []  # one seed: nothing to pool
-    assert seed_pool_rows(cfg, "none", None, [arrays[0], {}]) == []  # a seed without scores: nothing
+    partial = seed_pool_rows(cfg, "none", None, [arrays[0], {ARRAY_TRA_SCORES: arrays[1][ARRAY_TRA_SCORES]}])
+    assert {r.component for r in partial} == {TRA_SEEDS}  # a seed without MIA scores: no MIA pool
     rows = seed_pool_rows(cfg, "none", None, arrays)
-    assert {r.component for r in rows} == {MIA_SEEDS} and {r.seed for r in rows} == {cfg.run.seed}
+    assert {r.component for r in rows} == {MIA_SEEDS, TRA_SEEDS} and {r.seed for r in rows} == {cfg.run.seed}
     per_seed = [Row(defense="none", eps_target=None, seed=s, component="mia.best", metric="auc", value=0.7 + 0.01 * s,
                     level="recording") for s in range(3)]
     table = build_table(per_seed + rows)
     assert table[0]["seeds"] == 3 and "mia_auc_std" in table[0]
     assert isinstance(table[0]["mia_auc_seeds"], float) and "mia_auc_seeds_std" not in table[0]
+    assert isinstance(table[0]["tra_auc_seeds"], float) and table[0]["tra_seeds_models"] == 9
