@@ -94,6 +94,21 @@ def test_the_pooled_trajectory_auc_is_that_of_every_seeds_games_together():
     assert "tpr_1pct" not in out  # a few hundred pairs resolve no low FPR
 
 
+def test_a_games_pair_scores_survive_the_job_cache_and_arrays_pt():
+    from types import SimpleNamespace
+
+    from attacks.tra.evaluate import pair_scores
+    from core.arrays import pack, unpack
+
+    games = [SimpleNamespace(pairs=[(SimpleNamespace(rec=r), None) for r in (0, 1)], score_member=np.array([0.4, 0.1]),
+                             score_nonmember=np.array([np.nan, -0.2])) for _ in range(2)]
+    recordings = [SimpleNamespace(subject="s0"), SimpleNamespace(subject="s1")]
+    back = unpack(pack({ARRAY_TRA_SCORES: pair_scores(games, recordings)}))[ARRAY_TRA_SCORES]
+    assert list(back["subject"]) == ["s0", "s1"] * 4 and list(np.asarray(back["target"])) == [0, 0, 1, 1] * 2
+    assert list(np.asarray(back["member"])) == [True] * 4 + [False] * 4
+    np.testing.assert_array_equal(np.asarray(back["score"]), [0.4, 0.1, 0.4, 0.1, np.nan, -0.2, np.nan, -0.2])
+
+
 def test_a_row_of_several_seeds_gets_one_pooled_reading_per_family_without_a_spread():
     from pipeline.config import from_dict, load_profile
 

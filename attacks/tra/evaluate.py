@@ -139,13 +139,14 @@ def run_game(recordings: list[Recording] | tuple[Recording, ...], predict: Predi
 def pair_scores(games: Sequence[TraResult], recordings: Sequence[Recording]) -> dict[str, np.ndarray]:
     """The calibrated scores of every game, members then non-members of each: score (2P,), member
     (2P,), subject (2P,) of the pair (both segments of a pair share it) and target (2P,), the game's
-    index. NaN scores (no reference model) are kept; what `pool_games` and the pool over seeds read."""
-    subject = np.array([recordings[m.rec].subject for g in games for m, _ in g.pairs])  # (P,)
+    index. NaN scores (no reference model) are kept; what `pool_games` and the pool over seeds read.
+    The subjects are a list: the saved arrays (core/arrays.py) hold numbers only."""
+    subject = [recordings[m.rec].subject for g in games for m, _ in g.pairs]  # (P,)
     target = np.concatenate([np.full(len(g.pairs), i) for i, g in enumerate(games)])  # (P,)
-    n = subject.size
+    n = len(subject)
     return {"score": np.r_[np.concatenate([g.score_member for g in games]),
                            np.concatenate([g.score_nonmember for g in games])],
-            "member": np.r_[np.ones(n, bool), np.zeros(n, bool)], "subject": np.r_[subject, subject],
+            "member": np.r_[np.ones(n, bool), np.zeros(n, bool)], "subject": subject + subject,
             "target": np.r_[target, target]}
 
 
@@ -183,7 +184,7 @@ def pool_games(games: Sequence[TraResult], recordings: Sequence[Recording], cfg:
     ok = np.isfinite(paired["score"])
     labels = paired["member"][ok]
     if labels.any() and not labels.all():
-        scores, groups = paired["score"][ok], paired["subject"][ok]
+        scores, groups = paired["score"][ok], np.asarray(paired["subject"])[ok]
         clusters = paired["target"][ok] if len(games) > 1 else None
         out["tra_auc"] = auc(scores, labels)
         iv = rate_intervals(scores, labels, scores >= np.median(scores), groups, fprs=(), n_boot=cfg.n_boot, rng=rng,
