@@ -61,6 +61,18 @@ def test_without_signal_the_pooled_interval_holds_chance():
     assert misses <= 5
 
 
+def test_seeds_whose_headlines_differ_pool_the_first_seeds_attack():
+    rng = np.random.default_rng(6)
+    runs = [scores(rng, shift=1.0) for _ in range(2)]
+    runs[1]["headline"] = "loss"  # its own choice differed: its scores of the first seed's attack are pooled
+    out = pool_seeds(runs, rng=np.random.default_rng(1), n_boot=100)
+    s = np.concatenate([r["scores"]["lira_rec"] for r in runs])
+    assert out["attack"] == "lira_rec" and out["auc"] == pytest.approx(auc(s, np.concatenate([r["member"] for r in runs])))
+    del runs[1]["scores"]["lira_rec"]
+    with pytest.raises(ValueError, match="no scores of 'lira_rec'"):
+        pool_seeds(runs, rng=rng)
+
+
 def test_one_run_or_one_class_is_refused():
     rng = np.random.default_rng(4)
     with pytest.raises(ValueError, match=">= 2 runs"):
