@@ -58,7 +58,7 @@ def headline_cells(row: dict[str, Cell]) -> list[str]:
     """One row of the headline table: the defense (with its tuned setting), the claim, both audits with
     their ceilings, the three attack families with intervals and sample sizes, and utility against the
     constant-speed baseline."""
-    if row.get("diverged"):
+    if row.get("diverged") and row.get("ate") is None:  # no trained model: nothing but the divergence to show
         tail = [f"diverged: {row['diverged']}"] + [""] * 6
     else:
         mia = "--" if row.get("mia_auc") is None else (

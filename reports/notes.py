@@ -94,6 +94,9 @@ def job_caveats(rows: list[Row]) -> list[str]:
         notes = []
         if v.get(DIVERGED):
             notes.append(f"training diverged: {v[DIVERGED]}")
+        if v.get(("audit.onerun", "diverged")):
+            where = v[("audit.onerun", "diverged")]
+            notes.append(f"the one-run audit's model diverged ({where}); the step audit stands")
         for comp, name in (("audit.step", "step audit"), ("audit.onerun", "one-run audit")):
             lb, ceiling = v.get((comp, "eps_lb")), v.get((comp, "max_certifiable"))
             claim = v.get((comp, "eps_claimed"))

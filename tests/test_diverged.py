@@ -7,19 +7,22 @@ from __future__ import annotations
 import json
 import pickle
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 from helpers import smoke, table
 
-from attacks.bank import bank_diverged
+import attacks.audit.run as audit_run
+from attacks.bank import FamilyResult, bank_diverged
 from core import schema
 from core.errors import TrainingDiverged
-from core.results import Row
+from core.results import Measure, Row
 from defenses.registry import BUILTIN, DEFENSES
 from pipeline.families import FAMILIES, Family
 from reports.eps_plots import _mark_diverged, ate_eps_plot, mia_eps_plot, plt
+from reports.headline import headline_cells
 from reports.table import build_table, diverged_notes, to_markdown
 
 PLUGIN = Path(__file__).parent / "plugins" / "diverging.py"
@@ -154,3 +157,30 @@ def test_a_finite_loss_with_a_non_finite_gradient_stops_before_the_defense(name:
                             groups=groups)
     assert torch.isnan(loss)
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())  # no step taken
+
+
+def test_a_diverged_one_run_model_leaves_the_step_audit_standing(monkeypatch) -> None:
+    step = Measure(schema.AUDIT_STEP, "eps_lb", 1.5)
+    monkeypatch.setattr(audit_run, "step_family", lambda *args: FamilyResult([step]))
+
+    def diverges(*args, **kwargs):
+        raise TrainingDiverged("boom", "audit", 6, 156, float("nan"))
+
+    monkeypatch.setitem(audit_run.ONE_RUN, "whitebox", diverges)
+    bank = SimpleNamespace(target=None, recipe=None, train_idx=None, val_idx=None, cache=None,
+                           windows=SimpleNamespace(windows_of=lambda recordings: None),
+                           splits=SimpleNamespace(test=None))
+    found = {(m.component, m.metric): m.value
+             for m in audit_run.run_family(bank, audit_run.AuditRunConfig(onerun_canaries=10)).measures}
+    assert found[(schema.AUDIT_STEP, "eps_lb")] == 1.5
+    assert found[(schema.AUDIT_ONERUN, "diverged")] == "audit at epoch 6, step 156 (loss nan)"
+    assert (schema.AUDIT_ONERUN, "eps_lb") not in found
+
+
+def test_the_headline_shows_the_attacks_of_a_row_whose_attack_model_alone_diverged() -> None:
+    row = {"defense": "none", "eps_target": None, "diverged": "audit: audit at epoch 6, step 156 (loss nan)",
+           "ate": 8.0, "ate_sd": 1.5, "mia_auc": 0.8, "mia_attack": "lira_rec"}
+    cells = headline_cells(row)
+    assert not any(c.startswith("diverged") for c in cells) and "lira_rec 0.800" in cells[8]
+    bank_lost = {"defense": "gani", "eps_target": 1.0, "diverged": "shadow 1 at epoch 5, step 45 (loss nan)"}
+    assert headline_cells(bank_lost)[8] == "diverged: shadow 1 at epoch 5, step 45 (loss nan)"

@@ -7,8 +7,8 @@ import pytest
 
 from attacks.mia.seeds import pool_seeds
 from attacks.stats import auc, rate_intervals
-from core.results import Row
 from attacks.tra.evaluate import pool_seeds as pool_tra_seeds
+from core.results import Row
 from core.schema import ARRAY_MIA_SCORES, ARRAY_TRA_SCORES, MIA_SEEDS, TRA_SEEDS
 from pipeline.run import seed_pool_rows
 from reports.table import build_table
@@ -67,7 +67,8 @@ def test_seeds_whose_headlines_differ_pool_the_first_seeds_attack():
     runs[1]["headline"] = "loss"  # its own choice differed: its scores of the first seed's attack are pooled
     out = pool_seeds(runs, rng=np.random.default_rng(1), n_boot=100)
     s = np.concatenate([r["scores"]["lira_rec"] for r in runs])
-    assert out["attack"] == "lira_rec" and out["auc"] == pytest.approx(auc(s, np.concatenate([r["member"] for r in runs])))
+    y = np.concatenate([r["member"] for r in runs])
+    assert out["attack"] == "lira_rec" and out["auc"] == pytest.approx(auc(s, y))
     del runs[1]["scores"]["lira_rec"]
     with pytest.raises(ValueError, match="no scores of 'lira_rec'"):
         pool_seeds(runs, rng=rng)

@@ -18,6 +18,7 @@ that the other attacks see); it shares the target's recipe but is not the target
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 
 import numpy as np
@@ -43,12 +44,15 @@ from core import schema
 from core.cache import Cache
 from core.config import Config, require
 from core.device import model_device
+from core.errors import TrainingDiverged
 from core.results import Measure
 from core.seeds import np_rng, torch_gen
 from targets.data.windows import WindowSet
 from targets.grads import group_means, per_sample_gradients
 from targets.train import TrainedModel, make_plan
 from targets.units import draw_unit_windows, unit_ids, unit_members
+
+log = logging.getLogger(__name__)
 
 ONE_RUN_KINDS = ("whitebox", "blackbox")
 
@@ -206,13 +210,19 @@ def step_family(target: TrainedModel, recipe: Recipe, windows: WindowSet, train_
 
 
 def run_family(bank: Bank, cfg: AuditRunConfig) -> FamilyResult:
-    """The step audit ('audit.step') and, unless disabled, the one-run audit ('audit.onerun')."""
+    """The step audit ('audit.step') and, unless disabled, the one-run audit ('audit.onerun'). The
+    one-run audit trains a model of its own; when that training diverges, the step audit still
+    stands and the one-run audit reports where it diverged (`audit.onerun/diverged`)."""
     out = step_family(bank.target, bank.recipe, bank.windows, bank.train_idx, cfg).measures
     if cfg.onerun_canaries:
         began = time.perf_counter()
         heldout = bank.windows.windows_of(bank.splits.test)
-        found = ONE_RUN[cfg.onerun](bank.recipe, bank.windows, bank.train_idx, bank.val_idx, heldout, cfg,
-                                    cache=bank.cache)
+        try:
+            found = ONE_RUN[cfg.onerun](bank.recipe, bank.windows, bank.train_idx, bank.val_idx, heldout, cfg,
+                                        cache=bank.cache)
+        except TrainingDiverged as exc:
+            log.info("one-run audit: its model diverged: %s", exc.where)
+            found = {"diverged": exc.where}
         out += [Measure(schema.AUDIT_ONERUN, k, v) for k, v in found.items()]
         out.append(Measure(schema.AUDIT_ONERUN, "wall_s", time.perf_counter() - began, "s"))
     return FamilyResult(out)
