@@ -14,7 +14,7 @@ from light import LIGHT_GIA
 import run_audit
 from attacks.audit.bounds import VERDICTS
 from core.results import read_rows
-from core.schema import CLIPPING, RUN, TRA, TUNING
+from core.schema import CLIPPING, MIA_SEEDS, RUN, TRA, TRA_SEEDS, TUNING
 from defenses import DEFENSES, TrainingPlan
 from reports.columns import views
 
@@ -132,8 +132,11 @@ def test_smoke_run_writes_config_first_and_every_table(tmp_path: Path, capsys, n
     # ... and a paper's literal readings of its claim from a defense that has none (tests/test_paper_claims.py)
     readings = {col for col, src in sources.items() if "_printed" in src[1] or "_lemma" in src[1]}
     assert clipping and tuning and len(readings) == 10  # 7 of the claim and the step audit, 3 of the one-run audit
+    # ... and the readings pooled over several seeds from a run of one (tests/test_seed_pools.py has them filled)
+    pooled = {col for col, src in sources.items() if src[0] in (MIA_SEEDS, TRA_SEEDS)}
+    assert len(pooled) == 12
     assert {col for col, src in sources.items() if src not in numbers} == \
-        {"diverged"} | clipping | tuning | readings
+        {"diverged", "onerun_diverged"} | clipping | tuning | readings | pooled
     phases = {m: v for (c, m), v in numbers.items() if c == "run" and m.startswith("time_")}
     assert set(phases) == {f"time_{p}_s" for p in ("bank", "utility", "mia", "gia", "tra", "audit",
                                                    "target_training")}
