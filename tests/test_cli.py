@@ -167,9 +167,11 @@ def test_smoke_run_writes_config_first_and_every_table(tmp_path: Path, capsys, n
     assert [r["value"] for r in reused if r["metric"] == "models_from_cache" and r["seed"] == 1] == [0.0]
     (row,) = table(out)
     assert row["seeds"] == "2" and float(row["ate_std"]) > 0
+    assert row["mia_auc_seeds"] != "" and float(row["mia_seeds_models"]) == 2 * cfg["mia"]["loo_targets"]
     seed0 = [json.loads(x) for x in lines]
-    assert [r for r in reused if r["seed"] == 0 and r["metric"] != "job_from_cache"] == \
-        [r for r in seed0 if r["metric"] != "job_from_cache"]
+    pooled = (MIA_SEEDS, TRA_SEEDS)  # the two seeds' pooled readings, filed under the first seed
+    assert [r for r in reused if r["seed"] == 0 and r["metric"] != "job_from_cache" and r["component"] not in pooled] \
+        == [r for r in seed0 if r["metric"] != "job_from_cache"]
     # without the finished-job cache, the models still come from the model cache: same numbers
     for f in (tmp_path / "cache" / "job").glob("*.pt"):
         f.unlink()
