@@ -117,20 +117,23 @@ def run_all(cfg: AuditConfig, windows: WindowSet, *, cache: Cache,
     return rows, arrays
 
 
-# what a row of several seeds pools: (the plot array each seed saves, the pooled rows' component, how)
-SEED_POOLS = ((ARRAY_MIA_SCORES, MIA_SEEDS, pool_mia_seeds), (ARRAY_TRA_SCORES, TRA_SEEDS, pool_tra_seeds))
+# what a row of several seeds pools: (the plot array each seed saves, the pooled rows' component, how,
+# the config section whose n_boot the bootstrap takes)
+SEED_POOLS = ((ARRAY_MIA_SCORES, MIA_SEEDS, pool_mia_seeds, "mia"),
+              (ARRAY_TRA_SCORES, TRA_SEEDS, pool_tra_seeds, "tra"))
 
 
 def seed_pool_rows(cfg: AuditConfig, name: str, eps: float | None, seed_arrays: list[dict[str, Any]]) -> list[Row]:
     """The headline MIA and the calibrated TRA pooled over a row's seeds (attacks/seeds.py), as rows of
     the first seed; none for one seed, or for a family some seed kept no scores of."""
     out: list[Row] = []
-    for key, component, pool in SEED_POOLS:
+    for key, component, pool, section in SEED_POOLS:
         runs = [a.get(key) for a in seed_arrays]
         if len(runs) < 2 or not all(r is not None and len(r) for r in runs):
             continue
         try:
-            pooled = pool(runs, n_boot=cfg.mia.n_boot, rng=np_rng(cfg.run.seed, "seeds", component, name, str(eps)))
+            pooled = pool(runs, n_boot=getattr(cfg, section).n_boot,
+                          rng=np_rng(cfg.run.seed, "seeds", component, name, str(eps)))
         except ValueError as exc:
             log.warning("%s eps=%s: the %s scores of its seeds cannot be pooled (%s)", name, eps, component, exc)
             continue

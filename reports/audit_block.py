@@ -17,7 +17,6 @@ HEAD = ("defense", "eps", "claim RDP / PLD (tested)", "one-run eps_lb (ceiling)"
         "one-run power, verdict", "step eps_lb (ceiling) / claim", "step power, verdict", "closed form p")
 
 
-
 def _p(v: Cell) -> str:
     return f"{v:.2g}" if isinstance(v, int | float) and math.isfinite(float(v)) else "--"
 

@@ -5,12 +5,11 @@ and ceilings are each column's partners in the column catalogue (reports/columns
 """
 from __future__ import annotations
 
-import math
 import re
 from collections.abc import Callable
 
 from reports.columns import views
-from reports.table import markdown_table
+from reports.table import markdown_table, number
 
 Cell = float | str | None
 BEGIN = re.compile(r"<!-- begin generated: (?P<spec>[^>]*?) -->\n")
@@ -18,25 +17,21 @@ END = "<!-- end generated -->"
 
 
 # -- cells -------------------------------------------------------------------------------------------
-def _num(v: Cell, digits: int) -> str:
-    return "--" if not isinstance(v, int | float) or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
-
-
 def _pm(row: dict[str, Cell], col: str, digits: int, scale: float = 1.0) -> str:
     """The mean, and '± sd' over seeds where the row has several."""
     v = row.get(col)
     if not isinstance(v, int | float):
         return "--"
-    text = _num(scale * v, digits)
+    text = number(scale * v, digits)
     std = row.get(col + "_std")
-    return text + (f" ± {_num(scale * std, digits)}" if isinstance(std, int | float) else "")
+    return text + (f" ± {number(scale * std, digits)}" if isinstance(std, int | float) else "")
 
 
 def _interval(row: dict[str, Cell], col: str, digits: int, scale: float = 1.0) -> str:
     lo, hi = (row.get(c) for c in views().intervals[col])
     if not (isinstance(lo, int | float) and isinstance(hi, int | float)):
         return ""
-    return f" [{_num(scale * lo, digits)}, {_num(scale * hi, digits)}]"
+    return f" [{number(scale * lo, digits)}, {number(scale * hi, digits)}]"
 
 
 def count(v: Cell) -> str:
@@ -44,7 +39,7 @@ def count(v: Cell) -> str:
 
 
 def _bound(row: dict[str, Cell], col: str) -> str:
-    return f"{_pm(row, col, 2)} ({_num(row.get(views().ceilings[col]), 2)})"
+    return f"{_pm(row, col, 2)} ({number(row.get(views().ceilings[col]), 2)})"
 
 
 HEADLINE_HEAD = ("defense", "unit", "eps", "claim: run / step", "step eps_lb (ceiling)", "verdict",
@@ -65,23 +60,23 @@ def headline_cells(row: dict[str, Cell]) -> list[str]:
             f"{row.get('mia_attack')} {_pm(row, 'mia_auc', 3)}{_interval(row, 'mia_auc', 3)}, "
             f"{count(row.get('mia_nonmembers'))}")
         if isinstance(row.get("mia_auc_seeds"), float):  # several seeds: their targets pooled, one interval
-            mia = (f"{row.get('mia_attack')} {_num(row['mia_auc_seeds'], 3)}{_interval(row, 'mia_auc_seeds', 3)}, "
+            mia = (f"{row.get('mia_attack')} {number(row['mia_auc_seeds'], 3)}{_interval(row, 'mia_auc_seeds', 3)}, "
                    f"{count(row.get('mia_seeds_nonmembers'))}, {count(row.get('seeds'))} seeds pooled")
         spread = "--" if row.get("mia_auc_target_mean") is None else (
-            f"{_pm(row, 'mia_auc_target_mean', 3)} ({_num(row.get('mia_auc_target_min'), 3)}-"
-            f"{_num(row.get('mia_auc_target_max'), 3)})")
+            f"{_pm(row, 'mia_auc_target_mean', 3)} ({number(row.get('mia_auc_target_min'), 3)}-"
+            f"{number(row.get('mia_auc_target_max'), 3)})")
         mem = "--" if row.get("mem_ratio") is None else f"{_pm(row, 'mem_ratio', 2)}{_interval(row, 'mem_ratio', 2)}"
         gia = "--" if row.get("gia_success") is None else (
             f"{_pm(row, 'gia_success', 1, 100)}{_interval(row, 'gia_success', 1, 100)} of {count(row.get('gia_n'))}")
         tra = "--" if row.get("tra_auc") is None else (
             f"{_pm(row, 'tra_auc', 3)}{_interval(row, 'tra_auc', 3)}, {count(row.get('tra_n'))}")
         if isinstance(row.get("tra_auc_seeds"), float):  # several seeds: their games pooled, one interval
-            tra = (f"{_num(row['tra_auc_seeds'], 3)}{_interval(row, 'tra_auc_seeds', 3)}, "
+            tra = (f"{number(row['tra_auc_seeds'], 3)}{_interval(row, 'tra_auc_seeds', 3)}, "
                    f"{count(row.get('seeds'))} seeds pooled")
-        ate = "--" if row.get("ate") is None else f"{_pm(row, 'ate', 2)} ({_num(row.get('ate_sd'), 2)})"
-        tail = [mia, spread, mem, gia, tra, ate, _num(row.get("ate_naive"), 2)]
+        ate = "--" if row.get("ate") is None else f"{_pm(row, 'ate', 2)} ({number(row.get('ate_sd'), 2)})"
+        tail = [mia, spread, mem, gia, tra, ate, number(row.get("ate_naive"), 2)]
     claim = "--" if row.get("eps_claimed") in (None, "inf") else (
-        f"{_num(row.get('eps_claimed'), 3)} / {_num(row.get('eps_step_claimed'), 2)}")
+        f"{number(row.get('eps_claimed'), 3)} / {number(row.get('eps_step_claimed'), 2)}")
     eps = "--" if row.get("eps_target") is None else f"{row['eps_target']:g}"
     tuned = f" ({row['tuned']})" if row.get("tuned") else ""  # the setting public-data tuning chose, if any
     head = [f"`{row['defense']}`{tuned}", str(row.get("privacy_unit") or "--"), eps, claim, _bound(row, "eps_lb_step"),

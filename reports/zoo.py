@@ -17,7 +17,6 @@ HEAD = ("bug", "row", "step eps_lb (ceiling) / claim", "step verdict", "one-run 
         "plan checks (sampling, closed form)", "caught")
 
 
-
 def caught(row: dict[str, Cell]) -> bool:
     """Whether any check flagged the row: a `violated` verdict or a failed plan check."""
     return "violated" in (row.get("verdict_step"), row.get("verdict_onerun")) or bool(plan_failures(row))
