@@ -18,8 +18,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy import stats
 
+from core.intervals import clopper_pearson
 from core.io import atomic_write_text
 from core.schema import ARRAY_MIA_SCORES
 
@@ -91,8 +91,7 @@ class Exposure:
         k, n = self.above_all, self.n_members
         if n == 0:
             return float("nan"), float("nan"), float("nan")
-        lo = 0.0 if k == 0 else float(stats.beta.ppf(0.025, k, n - k + 1))
-        hi = 1.0 if k == n else float(stats.beta.ppf(0.975, k + 1, n - k))
+        lo, hi = clopper_pearson(k, n)
         return k / n, lo, hi
 
     def tpr_text(self) -> str:
