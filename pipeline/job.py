@@ -221,8 +221,10 @@ def run_defense(cfg: AuditConfig, name: str, eps: float | None, seed: int, windo
         models = train_bank(recipe, windows, splits, val_idx, cfg=cfg.bank, cache=cache, backend=backend)
     except TrainingDiverged as exc:
         status.info("[%s] training diverged: %s", label, exc.where)
+        bank_s = time.perf_counter() - start  # the bank's time until it diverged
         out = diverged_bank(cfg, recipe, windows, splits, exc, label)
-        out.append(Measure(*schema.WALL_S, time.perf_counter() - start, "s"))
+        out += [Measure(schema.RUN, schema.phase_metric("bank"), bank_s, "s"),
+                Measure(*schema.WALL_S, time.perf_counter() - start, "s")]
         return [m.row(defense=name, eps_target=eps, seed=seed) for m in out], {}
     phases = {"bank": time.perf_counter() - start}  # phase -> wall seconds of this row (the breakdown)
     status.info("[%s] bank done in %.0f s (%d from cache)", label, phases["bank"], sum(m.from_cache for m in models))
@@ -279,7 +281,9 @@ def diverged_bank(cfg: AuditConfig, recipe: Recipe, windows: WindowSet, splits: 
         entry = FAMILIES[family]
         if entry.untrained is not None:
             status.info("[%s] %s on the initial weights ...", label, family)
+            began = time.perf_counter()
             out += entry.untrained(target, recipe, windows, train_idx, getattr(cfg, entry.section)).measures
+            out.append(Measure(schema.RUN, schema.phase_metric(family), time.perf_counter() - began, "s"))
             ran.append(family)
     note = f"; {', '.join(ran)} on the initial weights" if ran else ""
     return [Measure(*schema.DIVERGED, exc.where + note), *out]

@@ -20,6 +20,7 @@ from defenses import BUILTIN
 from pipeline.config import AuditConfig
 from pipeline.run import config_from_saved, settings_differ
 from reports.audit_block import audit_block
+from reports.cost import cost_block
 from reports.glossary import glossary_markdown
 from reports.headline import block_specs, replace_blocks, rows_block
 from reports.notes import KeptFolder, folder_notes, index_markdown, read_provenance
@@ -80,17 +81,20 @@ def _order(rows: list) -> list:
 def render_block(spec: str, folders: list[KeptFolder]) -> str:
     """A block's body from its spec: `headline FOLDER [eps=E]` (the kept folders under FOLDER, only
     the jobs at eps E and those without eps), `grid FOLDER` (every job under FOLDER), `zoo FOLDER`
-    (the planted bugs beside their twins, reports/zoo.py) or `audits FOLDER` (every claim, bound,
-    ceiling, power and verdict of the audits, reports/audit_block.py)."""
+    (the planted bugs beside their twins, reports/zoo.py), `audits FOLDER` (every claim, bound,
+    ceiling, power and verdict of the audits, reports/audit_block.py) or `cost FOLDER` (each job's
+    phase times, folder by folder, reports/cost.py: the same job may be in several folders there)."""
     parts = spec.split()
-    kinds = {"headline": (2, 3), "grid": (2, 3), "zoo": (2,), "audits": (2,)}
+    kinds = {"headline": (2, 3), "grid": (2, 3), "zoo": (2,), "audits": (2,), "cost": (2,)}
     if not parts or parts[0] not in kinds or len(parts) not in kinds[parts[0]]:
         raise InputError(f"generated block {spec!r}: expected 'headline FOLDER [eps=E]', 'grid FOLDER', "
-                         "'zoo FOLDER' or 'audits FOLDER'")
+                         "'zoo FOLDER', 'audits FOLDER' or 'cost FOLDER'")
     source = parts[1].rstrip("/")
     chosen = [f for f in folders if f.path == source or f.path.startswith(source + "/")]
     if not chosen:
         raise InputError(f"generated block {spec!r}: no kept run folder under {source}")
+    if parts[0] == "cost":  # times of one job made twice (before and after a change) stand side by side
+        return cost_block(chosen, source)
     owner: dict[tuple, str] = {}
     for f in chosen:  # as `--report-only` merges: a job held by two folders has no one row
         for job in {(r.defense, r.eps_target, r.seed) for r in f.rows}:

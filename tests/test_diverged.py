@@ -72,6 +72,11 @@ def test_a_diverged_bank_is_a_row_with_its_claim_and_step_audit(tmp_path: Path, 
     assert code == 0 and table(out) == [row]
     rows = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
     assert [r["value"] for r in rows if (r["component"], r["metric"]) == schema.JOB_FROM_CACHE] == [1.0]
+    # the cost of a diverged row is broken down too: the bank until it diverged, and the audit that ran
+    phases = {r["metric"]: r["value"] for r in rows if r["component"] == schema.RUN and r["metric"].startswith("time_")}
+    assert set(phases) == {schema.phase_metric("bank"), schema.phase_metric("audit")}, phases
+    wall = next(r["value"] for r in rows if (r["component"], r["metric"]) == schema.WALL_S)
+    assert 0 < sum(phases.values()) <= wall
 
 
 @pytest.mark.slow
