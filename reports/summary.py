@@ -2,9 +2,11 @@
 
 What the CLI prints at the end of a run and as each job finishes: the defense, eps, the claim (run /
 step), both audits' bounds with their ceilings and verdicts, the headline MIA AUC with its interval,
-GIA success, the TRA AUC and the bank's ATE. Every number's n, the other columns and the paper's
-reference rows stay in table.md / table.csv / table.tex. With `colour`, verdicts carry `rich` markup
-(red violated, green not refuted, yellow inconclusive); the widths are those of the plain text.
+GIA success, the TRA AUC and the bank's ATE. A row of several seeds shows the MIA and TRA readings
+pooled over the seeds' targets, as the table's headline cells do (not the mean of per-seed AUCs).
+Every number's n, the other columns and the paper's reference rows stay in table.md / table.csv /
+table.tex. With `colour`, verdicts carry `rich` markup (red violated, green not refuted, yellow
+inconclusive); the widths are those of the plain text.
 """
 from __future__ import annotations
 
@@ -40,11 +42,14 @@ def cells(row: dict[str, Cell]) -> list[str]:
     run_claim = row.get("eps_claimed")
     claimed = isinstance(run_claim, int | float) and math.isfinite(float(run_claim))
     claim = f"{_f(run_claim, 2)}/{_f(row.get('eps_step_claimed'), 2)}" if claimed else "--"
-    mia = "--" if row.get("mia_auc") is None else \
-        f"{_short(row['mia_auc'])} [{_short(row.get('mia_auc_lo'))},{_short(row.get('mia_auc_hi'))}]"
+    pooled = isinstance(row.get("mia_auc_seeds"), float)  # several seeds: the table's pooled reading, not a mean
+    auc = "mia_auc_seeds" if pooled else "mia_auc"
+    mia = "--" if row.get(auc) is None else \
+        f"{_short(row[auc])} [{_short(row.get(auc + '_lo'))},{_short(row.get(auc + '_hi'))}]"
     gia = "--" if row.get("gia_success") is None else f"{100 * float(row['gia_success']):.0f}%"
-    tra = "--" if row.get("tra_auc") is None else _short(row["tra_auc"])
-    if row.get("diverged"):
+    tra_col = "tra_auc_seeds" if isinstance(row.get("tra_auc_seeds"), float) else "tra_auc"
+    tra = "--" if row.get(tra_col) is None else _short(row[tra_col])
+    if row.get("diverged") and row.get("ate") is None:  # no trained model; an attack's own model diverging is not that
         mia, gia, tra = "diverged", "--", "--"
     return [str(row["defense"]), eps, claim, _bound(row, "eps_lb_step", "eps_lb_step_max"),
             VERDICT_SHORT.get(str(row.get("verdict_step")), "--"), _bound(row, "eps_lb_onerun", "eps_lb_onerun_max"),

@@ -38,4 +38,15 @@ def test_colour_markup_leaves_the_plain_text_as_it_was() -> None:
     coloured = summary_line(row, colour=True)
     assert "[bold red]" in coloured and "[green]" in coloured
     assert Text.from_markup(coloured).plain == summary_line(row)
-    assert summary_line({**row, "diverged": "shadow 1 at epoch 2"}).split()[-4:] == ["diverged", "--", "--", "7.10"]
+    # a bank that diverged trained nothing to attack; an attack's own model diverging leaves the rest standing
+    assert summary_line({**row, "diverged": "shadow 1 at epoch 2", "ate": None}).split()[-4:] == \
+        ["diverged", "--", "--", "--"]
+    assert "diverged" not in summary_line({**row, "diverged": "audit: audit at epoch 2", "mia_auc": 0.8})
+
+
+def test_a_row_of_several_seeds_shows_its_pooled_readings() -> None:
+    row = {"defense": "none", "eps_target": None, "mia_auc": 0.574, "mia_auc_lo": 0.483, "mia_auc_hi": 0.663,
+           "mia_auc_seeds": 0.569, "mia_auc_seeds_lo": 0.514, "mia_auc_seeds_hi": 0.621, "tra_auc": 0.645,
+           "tra_auc_seeds": 0.644, "ate": 13.4}
+    assert cells(row)[7] == ".569 [.514,.621]" and cells(row)[9] == ".644"
+    assert cells({k: v for k, v in row.items() if "seeds" not in k})[7] == ".574 [.483,.663]"
