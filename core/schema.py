@@ -52,6 +52,7 @@ STEP_CLAIM = (AUDIT_STEP, "eps_claimed")
 STEP_BOUND = (AUDIT_STEP, "eps_lb")
 ONERUN_CLAIM = (AUDIT_ONERUN, "eps_claimed")
 ONERUN_BOUND = (AUDIT_ONERUN, "eps_lb")
+ONERUN_DIVERGED = (AUDIT_ONERUN, "diverged")  # text: where the one-run audit's own model diverged
 ATE = (UTILITY_BANK, "ate")
 ATE_SD = (UTILITY_BANK, "ate_sd")
 ATE_NAIVE = (UTILITY_NAIVE, "ate")  # the constant-speed baseline

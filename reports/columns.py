@@ -36,6 +36,7 @@ from core.schema import (
     MIA_SEEDS,
     ONERUN_BOUND,
     ONERUN_CLAIM,
+    ONERUN_DIVERGED,
     PRIVACY_UNIT,
     RUN,
     STEP_BOUND,
@@ -394,7 +395,7 @@ CATALOGUE: tuple[Column, ...] = (
       description="Pearson's two-sided test that the target's batch sizes vary as Poisson sampling at q makes "
                   "them (a shuffle's fixed batches vary too little, its short last batches too much), where the "
                   "sampler or the claim is Poisson; the gate fails a row below 0.001"),
-    C(name="onerun_diverged", source=(AUDIT_ONERUN, "diverged"), kind="text",
+    C(name="onerun_diverged", source=ONERUN_DIVERGED, kind="text",
       description="empty unless the one-run audit's own model diverged: where (the step audit still stands)"),
     C(name="diverged", source=DIVERGED, kind="text", summary_at=370, status_at=130,
       description="empty unless a training of the row diverged: which model, at which epoch and step (section 11)"),

@@ -13,15 +13,11 @@ from __future__ import annotations
 from core.results import Row
 from core.schema import JOB_FROM_CACHE, RUN, WALL_S, phase_metric
 from reports.notes import KeptFolder
-from reports.table import markdown_table
+from reports.table import markdown_table, number
 
 PHASES = ("bank", "target_training", "utility", "mia", "gia", "tra", "audit")  # the order of a job
 HEAD = ("folder", "commit", "profile", "job", "bank, s", "of it the target, s", "utility, s", "MIA, s", "GIA, s",
         "TRA, s", "audit, s", "wall, s")
-
-
-def _seconds(v: float | None) -> str:
-    return "--" if v is None else f"{v:.0f}"
 
 
 def job_times(rows: tuple[Row, ...]) -> dict[tuple, dict[str, float]]:
@@ -50,8 +46,8 @@ def cost_block(folders: list[KeptFolder], source: str) -> str:
         for (defense, eps, seed), t in sorted(job_times(f.rows).items(), key=lambda kv: (kv[0][0], kv[0][2])):
             job = defense if eps is None else f"{defense} eps={eps:g}"
             job += f", seed {seed}" + (" (from the job cache)" if t.get("cached") else "")
-            body.append([f"`{f.path}`", f"`{commit}`", profile, job, *(_seconds(t.get(p)) for p in PHASES),
-                         _seconds(t.get("wall"))])
+            body.append([f"`{f.path}`", f"`{commit}`", profile, job, *(number(t.get(p), 0) for p in PHASES),
+                         number(t.get("wall"), 0)])
     lines = [f"From the kept folders under `{source}` (how each was made: its NOTES.md). Seconds of wall time on "
              "the machine that made each folder; the target trains inside the bank; `--`: the phase did not run "
              "(a diverged bank trains nothing after it diverges, and its audit runs on the initial weights).", "",

@@ -9,7 +9,7 @@ import re
 from collections.abc import Callable
 
 from reports.columns import views
-from reports.table import markdown_table, number
+from reports.table import markdown_table, number, trained_nothing
 
 Cell = float | str | None
 BEGIN = re.compile(r"<!-- begin generated: (?P<spec>[^>]*?) -->\n")
@@ -53,7 +53,7 @@ def headline_cells(row: dict[str, Cell]) -> list[str]:
     """One row of the headline table: the defense (with its tuned setting), the claim, both audits with
     their ceilings, the three attack families with intervals and sample sizes, and utility against the
     constant-speed baseline."""
-    if row.get("diverged") and row.get("ate") is None:  # no trained model: nothing but the divergence to show
+    if trained_nothing(row):  # no trained model: nothing but the divergence to show
         tail = [f"diverged: {row['diverged']}"] + [""] * 6
     else:
         mia = "--" if row.get("mia_auc") is None else (

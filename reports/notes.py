@@ -17,7 +17,7 @@ from typing import Any
 
 from core.io import atomic_write_text
 from core.results import Row
-from core.schema import DIVERGED, JOB_FROM_CACHE, RUN, WALL_S
+from core.schema import DIVERGED, JOB_FROM_CACHE, ONERUN_DIVERGED, RUN, WALL_S
 from reports.headline import Cell, count, headline_table
 from reports.table import build_table, row_label
 
@@ -94,8 +94,8 @@ def job_caveats(rows: list[Row]) -> list[str]:
         notes = []
         if v.get(DIVERGED):
             notes.append(f"training diverged: {v[DIVERGED]}")
-        if v.get(("audit.onerun", "diverged")):
-            where = v[("audit.onerun", "diverged")]
+        if v.get(ONERUN_DIVERGED):
+            where = v[ONERUN_DIVERGED]
             notes.append(f"the one-run audit's model diverged ({where}); the step audit stands")
         for comp, name in (("audit.step", "step audit"), ("audit.onerun", "one-run audit")):
             lb, ceiling = v.get((comp, "eps_lb")), v.get((comp, "max_certifiable"))

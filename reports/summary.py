@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import math
 
+from reports.table import seed_pooled, trained_nothing
+
 Cell = float | str | None
 WIDTH = 120
 VERDICT_SHORT = {"violated": "violated", "not refuted": "not refuted", "inconclusive": "inconclusive", "n/a": "n/a"}
@@ -42,14 +44,13 @@ def cells(row: dict[str, Cell]) -> list[str]:
     run_claim = row.get("eps_claimed")
     claimed = isinstance(run_claim, int | float) and math.isfinite(float(run_claim))
     claim = f"{_f(run_claim, 2)}/{_f(row.get('eps_step_claimed'), 2)}" if claimed else "--"
-    pooled = isinstance(row.get("mia_auc_seeds"), float)  # several seeds: the table's pooled reading, not a mean
-    auc = "mia_auc_seeds" if pooled else "mia_auc"
+    auc = seed_pooled(row, "mia_auc")  # several seeds: the table's pooled reading, not a mean
     mia = "--" if row.get(auc) is None else \
         f"{_short(row[auc])} [{_short(row.get(auc + '_lo'))},{_short(row.get(auc + '_hi'))}]"
     gia = "--" if row.get("gia_success") is None else f"{100 * float(row['gia_success']):.0f}%"
-    tra_col = "tra_auc_seeds" if isinstance(row.get("tra_auc_seeds"), float) else "tra_auc"
+    tra_col = seed_pooled(row, "tra_auc")
     tra = "--" if row.get(tra_col) is None else _short(row[tra_col])
-    if row.get("diverged") and row.get("ate") is None:  # no trained model; an attack's own model diverging is not that
+    if trained_nothing(row):
         mia, gia, tra = "diverged", "--", "--"
     return [str(row["defense"]), eps, claim, _bound(row, "eps_lb_step", "eps_lb_step_max"),
             VERDICT_SHORT.get(str(row.get("verdict_step")), "--"), _bound(row, "eps_lb_onerun", "eps_lb_onerun_max"),

@@ -127,6 +127,17 @@ def _summary_rows(table: list[dict[str, Cell]]) -> list[list[str]]:
     return out
 
 
+def trained_nothing(row: dict[str, Cell]) -> bool:
+    """A row whose bank diverged: no model to attack or measure, only the divergence (an attack's own
+    model diverging, such as the one-run audit's, leaves the rest of the row standing)."""
+    return bool(row.get("diverged")) and row.get("ate") is None
+
+
+def seed_pooled(row: dict[str, Cell], col: str) -> str:
+    """`col`, or its pooled-over-seeds partner `col_seeds` where the row has one (several seeds)."""
+    return col + "_seeds" if isinstance(row.get(col + "_seeds"), float) else col
+
+
 def number(v: Cell, digits: int = 2) -> str:
     """A finite number at fixed digits, else "--" (the generated blocks' cells)."""
     return f"{v:.{digits}f}" if isinstance(v, int | float) and math.isfinite(float(v)) else "--"

@@ -222,7 +222,7 @@ def run_family(bank: Bank, cfg: AuditRunConfig) -> FamilyResult:
                                         cache=bank.cache)
         except TrainingDiverged as exc:
             log.info("one-run audit: its model diverged: %s", exc.where)
-            found = {"diverged": exc.where}
+            found = {schema.ONERUN_DIVERGED[1]: exc.where}
         out += [Measure(schema.AUDIT_ONERUN, k, v) for k, v in found.items()]
         out.append(Measure(schema.AUDIT_ONERUN, "wall_s", time.perf_counter() - began, "s"))
     return FamilyResult(out)
