@@ -28,7 +28,7 @@ from reports.exposure import RULE, exposures
 from reports.headline import HEADLINE_HEAD, headline_cells
 from reports.notes import job_caveats, read_provenance
 from reports.summary import FIELDS, cells
-from reports.table import PAPER_COLS, Cell, build_table, file_stem, paper_rows, row_label
+from reports.table import PAPER_COLS, Cell, build_table, file_stem, paper_rows, row_label, trained_nothing
 
 # the plots in the order a reader wants them; `per_row` kinds are expected for a row whose family ran
 KINDS = (("roc", "membership inference: ROC curves", "mia_auc"),
@@ -132,7 +132,7 @@ def figures_html(table: list[dict[str, Cell]], folder: Path) -> tuple[str, list[
             path = folder / f"{kind}-{file_stem(str(row['defense']), row['eps_target'])}.png"
             if path.is_file():
                 parts.append(_figure(path, f"{label}: {caption}"))
-            elif row.get(needs) is not None and not row.get("diverged"):
+            elif row.get(needs) is not None and not trained_nothing(row):
                 missing.append(f"{path.name} ({caption} of {label})")
     for stem, caption in GRID_PLOTS:
         if (folder / f"{stem}.png").is_file():

@@ -16,7 +16,7 @@ from test_exposure import fake
 from core.results import read_rows, write_rows
 from core.schema import ARRAY_MIA_SCORES
 from reports.figures import plt, save
-from reports.html import render_report, write_report
+from reports.html import figures_html, render_report, write_report
 from reports.table import build_table
 
 GOLDEN = Path(__file__).parent / "golden" / "results.jsonl"
@@ -77,6 +77,17 @@ def test_a_damaged_folder_still_gets_a_report_naming_what_is_missing(folder: Pat
     assert "gia-gani-eps1.png" in missing and "provenance.json" in missing and "arrays.pt" in missing
     assert "gia-none.png" not in missing
     assert "no per-recording scores" in page and page.count("data:image/png;base64,") == 14
+
+
+def test_a_missing_plot_is_named_unless_no_model_trained(tmp_path: Path) -> None:
+    # a row whose one-run audit model alone diverged still has its bank's plots to show; a row whose
+    # bank diverged has none to miss
+    trained = {"defense": "none", "eps_target": None, "mia_auc": 0.8, "ate": 8.0, "diverged": "audit one-run model"}
+    nothing = {"defense": "gani", "eps_target": 1.0, "ate": None, "diverged": "bank model 0"}
+    _, missing = figures_html([trained, nothing], tmp_path)
+    names = [m.split()[0] for m in missing]
+    assert "roc-none.png" in names and "trajectory-none.png" in names
+    assert not any("gani" in n for n in names)
 
 
 def _browser(*args: str) -> subprocess.CompletedProcess:
