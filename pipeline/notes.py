@@ -21,6 +21,7 @@ from pipeline.config import AuditConfig
 from pipeline.run import config_from_saved, settings_differ
 from reports.audit_block import audit_block
 from reports.cost import cost_block
+from reports.frontier_block import frontier_block
 from reports.glossary import glossary_markdown
 from reports.headline import block_specs, replace_blocks, rows_block
 from reports.notes import KeptFolder, folder_notes, index_markdown, read_provenance
@@ -82,13 +83,15 @@ def render_block(spec: str, folders: list[KeptFolder]) -> str:
     """A block's body from its spec: `headline FOLDER [eps=E]` (the kept folders under FOLDER, only
     the jobs at eps E and those without eps), `grid FOLDER` (every job under FOLDER), `zoo FOLDER`
     (the planted bugs beside their twins, reports/zoo.py), `audits FOLDER` (every claim, bound,
-    ceiling, power and verdict of the audits, reports/audit_block.py) or `cost FOLDER` (each job's
-    phase times, folder by folder, reports/cost.py: the same job may be in several folders there)."""
+    ceiling, power and verdict of the audits, reports/audit_block.py), `frontier FOLDER [ref=NAME]`
+    (ATE with its interval against the claimed and audited eps, and NAME's ATE against each other
+    defense's, reports/frontier_block.py) or `cost FOLDER` (each job's phase times, folder by folder,
+    reports/cost.py: the same job may be in several folders there)."""
     parts = spec.split()
-    kinds = {"headline": (2, 3), "grid": (2, 3), "zoo": (2,), "audits": (2,), "cost": (2,)}
+    kinds = {"headline": (2, 3), "grid": (2, 3), "zoo": (2,), "audits": (2,), "frontier": (2, 3), "cost": (2,)}
     if not parts or parts[0] not in kinds or len(parts) not in kinds[parts[0]]:
         raise InputError(f"generated block {spec!r}: expected 'headline FOLDER [eps=E]', 'grid FOLDER', "
-                         "'zoo FOLDER', 'audits FOLDER' or 'cost FOLDER'")
+                         "'zoo FOLDER', 'audits FOLDER', 'frontier FOLDER [ref=NAME]' or 'cost FOLDER'")
     source = parts[1].rstrip("/")
     chosen = [f for f in folders if f.path == source or f.path.startswith(source + "/")]
     if not chosen:
@@ -102,6 +105,14 @@ def render_block(spec: str, folders: list[KeptFolder]) -> str:
                 raise InputError(f"generated block {spec!r}: job {job} is in both {owner[job]} and {f.path}")
             owner[job] = f.path
     rows = [r for f in chosen for r in f.rows]
+    if parts[0] == "frontier":
+        if len(parts) == 3 and not parts[2].startswith("ref="):
+            raise InputError(f"generated block {spec!r}: the third part is ref=NAME")
+        ref = parts[2][4:] if len(parts) == 3 else None
+        if ref is not None and ref not in {r.defense for r in rows}:
+            raise InputError(f"generated block {spec!r}: no row of {ref!r} under {source}")
+        stale = any(not f.current for f in chosen)
+        return frontier_block(build_table(_order(rows)), source, ref=ref, stale=stale)
     if len(parts) == 3:
         if not parts[2].startswith("eps="):
             raise InputError(f"generated block {spec!r}: the third part is eps=E")

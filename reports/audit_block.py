@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 
-from reports.table import Cell, markdown_table, number
+from reports.table import STALE_NOTE, Cell, markdown_table, number
 
 HEAD = ("defense", "eps", "claim RDP / PLD (tested)", "one-run eps_lb (ceiling)", "f-DP reading (ceiling)",
         "one-run power, verdict", "step eps_lb (ceiling) / claim", "step power, verdict", "closed form p")
@@ -51,6 +51,5 @@ def audit_block(table: list[dict[str, Cell]], source: str, *, stale: bool) -> st
              markdown_table(HEAD, [audit_cells(r) for r in table]).rstrip("\n"), "",
              f"{len(table)} rows, {len(verdicts)} verdicts: {counts or 'none'}."]
     if stale:
-        lines += ["", "The folder's settings differ from what its command gives today, or cannot be compared with "
-                  "it (results/README.md says which and why): re-run it to measure today's code."]
+        lines += ["", STALE_NOTE]
     return "\n".join(lines) + "\n"

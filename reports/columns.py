@@ -344,6 +344,8 @@ CATALOGUE: tuple[Column, ...] = (
       description="ATE per axis on held-out recordings (m), the mean over the bank's models"),
     C(name="ate_sd", source=ATE_SD, kind="number", summary_at=290,
       description="the sd of `ate` across the bank's models"),
+    C(name="ate_n", source=(UTILITY_BANK, "n_models"), kind="count", spread=False,
+      description="the bank's models that `ate` and `ate_sd` are over (the frontier's t-intervals use it)"),
     C(name="ate_euclid", source=(UTILITY_BANK, "ate_euclidean"), kind="number", summary_at=300,
       description="the Euclidean ATE (the paper's and the TRA game's), the mean over the bank's models"),
     C(name="rte", source=(UTILITY, "rte"), kind="number", summary_at=320,

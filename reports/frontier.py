@@ -5,11 +5,18 @@ claim neither audit refutes.
 A claim the audit refutes does not buy the utility it advertises, so the right panel puts each row
 at the step audit's lower bound on its per-step eps, next to its per-step claim, with the ceiling
 of the audit's sample marked (`frontier_plot`, reports/eps_plots.py). Drawn from the table's cells only.
+
+A row's ATE is the mean over its bank's models (over its seeds when it has several), so its 95 %
+interval is Student's t on that mean (`mean_interval`), and two rows are compared by the Welch
+interval of their difference (`difference`): the models of two banks are independent draws of two
+training recipes on the same data.
 """
 from __future__ import annotations
 
 import math
 from collections import defaultdict
+
+from scipy import stats
 
 Cell = float | str | None  # a table cell, as reports/table.py builds them
 REFUTED = "violated"
@@ -23,6 +30,44 @@ def num(v: Cell) -> float | None:
 def bar(row: dict[str, Cell]) -> float | None:
     """A row's ATE error bar: the sd over seeds when it has several, else the sd over the bank's models."""
     return num(row.get("ate_std")) if num(row.get("ate_std")) is not None else num(row.get("ate_sd"))
+
+
+def spread(row: dict[str, Cell]) -> tuple[float, float, int] | None:
+    """(mean, sd, n) a row's ATE interval rests on: over its seeds when it has several, else over its
+    bank's models; None without an ATE, a finite sd or two of them."""
+    mean, seeds = num(row.get("ate")), num(row.get("seeds"))
+    if seeds is not None and seeds > 1:
+        sd, n = num(row.get("ate_std")), seeds
+    else:
+        sd, n = num(row.get("ate_sd")), num(row.get("ate_n"))
+    if mean is None or sd is None or n is None or n < 2:
+        return None
+    return mean, sd, int(n)
+
+
+def mean_interval(row: dict[str, Cell], level: float = 0.95) -> tuple[float, float] | None:
+    """Student's t interval of the row's mean ATE."""
+    s = spread(row)
+    if s is None:
+        return None
+    mean, sd, n = s
+    half = float(stats.t.ppf(0.5 + level / 2, n - 1)) * sd / math.sqrt(n)
+    return mean - half, mean + half
+
+
+def difference(a: dict[str, Cell], b: dict[str, Cell], level: float = 0.95) -> tuple[float, float, float] | None:
+    """(a - b, lo, hi): the difference of two rows' mean ATE with its Welch t interval."""
+    sa, sb = spread(a), spread(b)
+    if sa is None or sb is None:
+        return None
+    (ma, da, na), (mb, db, nb) = sa, sb
+    va, vb = da * da / na, db * db / nb
+    d = ma - mb
+    if va + vb == 0:
+        return d, d, d
+    dof = (va + vb) ** 2 / (va * va / (na - 1) + vb * vb / (nb - 1))  # Welch-Satterthwaite
+    half = float(stats.t.ppf(0.5 + level / 2, dof)) * math.sqrt(va + vb)
+    return d, d - half, d + half
 
 
 def refuted_by(row: dict[str, Cell]) -> list[str]:

@@ -138,6 +138,11 @@ def seed_pooled(row: dict[str, Cell], col: str) -> str:
     return col + "_seeds" if isinstance(row.get(col + "_seeds"), float) else col
 
 
+# a generated block's closing line when a folder it reads is stale (pipeline/notes.py decides which)
+STALE_NOTE = ("The folder's settings differ from what its command gives today, or cannot be compared with it "
+              "(results/README.md says which and why): re-run it to measure today's code.")
+
+
 def number(v: Cell, digits: int = 2) -> str:
     """A finite number at fixed digits, else "--" (the generated blocks' cells)."""
     return f"{v:.{digits}f}" if isinstance(v, int | float) and math.isfinite(float(v)) else "--"

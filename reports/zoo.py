@@ -10,7 +10,7 @@ Numbers come from the kept run folder only.
 from __future__ import annotations
 
 from reports.check import plan_failures
-from reports.table import Cell, markdown_table, number
+from reports.table import STALE_NOTE, Cell, markdown_table, number
 
 TWIN = "-twin"
 HEAD = ("bug", "row", "step eps_lb (ceiling) / claim", "step verdict", "one-run verdict",
@@ -52,6 +52,5 @@ def zoo_block(table: list[dict[str, Cell]], source: str, *, stale: bool) -> str:
              markdown_table(HEAD, body).rstrip("\n"), "",
              f"{n_bugs} of {len(pairs)} bugs caught; {n_twins} of {len(pairs)} twins flagged."]
     if stale:
-        lines += ["", "The folder's settings differ from what its command gives today, or cannot be compared with "
-                  "it (results/README.md says which and why): re-run it to measure today's code."]
+        lines += ["", STALE_NOTE]
     return "\n".join(lines) + "\n"

@@ -5,10 +5,15 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 from PIL import Image
 
+from core.errors import InputError
+from core.results import Row
+from pipeline.notes import render_block
 from reports.eps_plots import frontier_plot
-from reports.frontier import bar, frontier_sentences, refuted_by
+from reports.frontier import bar, difference, frontier_sentences, mean_interval, refuted_by
+from reports.notes import KeptFolder
 
 
 def row(defense: str, eps: float | None, ate: float | None, sd: float | None = 1.0, *, step: str = "not refuted",
@@ -54,3 +59,77 @@ def test_the_headline_row_names_the_tuned_setting() -> None:
     assert headline_cells({**row("dpsgd", 1.0, 9.0), "tuned": "lr=0.01, C=16"})[0] == "`dpsgd` (lr=0.01, C=16)"
     assert headline_cells({**row("mine", 1.0, 9.0), "tuned": "untuned"})[0] == "`mine` (untuned)"
     assert headline_cells(row("dpsgd", 1.0, 9.0))[0] == "`dpsgd`"  # --tune off: nothing added
+
+
+def test_the_ate_interval_is_students_t_on_the_mean_and_the_difference_is_welchs() -> None:
+    from scipy import stats
+
+    rng = np.random.default_rng(7)
+    a, b = rng.normal(10.0, 2.0, size=5), rng.normal(8.0, 1.0, size=9)
+
+    def as_row(x: np.ndarray, **extra: object) -> dict:
+        return {"ate": float(x.mean()), "ate_sd": float(x.std(ddof=1)), "ate_n": float(len(x)), **extra}
+
+    lo, hi = mean_interval(as_row(a))
+    want = stats.t.interval(0.95, len(a) - 1, loc=a.mean(), scale=stats.sem(a))
+    assert (lo, hi) == pytest.approx(want, rel=1e-12)
+    d, dlo, dhi = difference(as_row(a), as_row(b))
+    ci = stats.ttest_ind(a, b, equal_var=False).confidence_interval(0.95)  # from the raw samples
+    assert d == pytest.approx(a.mean() - b.mean()) and (dlo, dhi) == pytest.approx((ci.low, ci.high), rel=1e-9)
+    # several seeds: the sd over seeds and their count, not the bank's
+    seeds = {"ate": 10.0, "ate_std": 1.0, "seeds": 4, "ate_sd": 9.0, "ate_n": 16.0}
+    assert mean_interval(seeds) == pytest.approx(stats.t.interval(0.95, 3, loc=10.0, scale=0.5))
+    assert mean_interval({"ate": 1.0, "ate_sd": 1.0, "ate_n": 1.0}) is None  # one model: no interval
+    assert difference(as_row(a), {"ate": None}) is None
+
+
+def test_the_ate_interval_covers_the_true_mean_95_percent_of_the_time() -> None:
+    rng = np.random.default_rng(11)
+    hits = 0
+    for _ in range(2000):  # 4 models a bank, as the frontier run keeps
+        x = rng.normal(5.0, 1.5, size=4)
+        lo, hi = mean_interval({"ate": float(x.mean()), "ate_sd": float(x.std(ddof=1)), "ate_n": 4.0})
+        hits += lo <= 5.0 <= hi
+    assert abs(hits / 2000 - 0.95) < 0.015  # binomial sd at n = 2000 is 0.005
+
+
+def _frontier_folder() -> KeptFolder:
+    rows = []
+    for defense, eps, ate, sd, lb in (("none", None, 6.0, 0.5, None), ("gani", 1.0, 7.0, 0.5, 11.8),
+                                      ("dpsgd", 1.0, 12.0, 0.6, 0.1), ("gani-dp", 1.0, 7.3, 0.6, 0.2),
+                                      ("gani", 2.0, None, None, None), ("dpsgd", 2.0, 9.0, 0.5, 0.2)):
+        def add(component: str, metric: str, value: float | str, defense: str = defense,
+                eps: float | None = eps) -> None:
+            rows.append(Row(defense=defense, eps_target=eps, seed=0, component=component, metric=metric, value=value))
+
+        if ate is None:
+            add("run", "diverged", "bank model 1 at epoch 3")
+            continue
+        add("utility.bank", "ate", ate)
+        add("utility.bank", "ate_sd", sd)
+        add("utility.bank", "n_models", 4.0)
+        if lb is not None:
+            add("audit.step", "eps_lb", lb)
+            add("audit.step", "verdict", "violated" if lb > 3 else "inconclusive")
+    return KeptFolder(path="results/frontier", config={"profile": "default"}, provenance={"commit": "abc"},
+                      rows=tuple(rows), differs=())
+
+
+def test_the_frontier_block_shows_intervals_and_compares_the_reference_at_equal_eps() -> None:
+    block = render_block("frontier results/frontier ref=gani", [_frontier_folder()])
+    assert "| 1.0 | `dpsgd` | off (`--tune off`) | 12.00 [" in block and "| 4 models |" in block
+    lines = [line for line in block.splitlines() if line.startswith("- eps 1: `gani` minus")]
+    assert len(lines) == 1
+    assert "minus `dpsgd` -5.00 m [" in lines[0]
+    assert "(`gani` lower; `gani`'s claim is refuted (step audit))" in lines[0]
+    assert "minus `gani-dp` -0.30 m [" in lines[0] and "not told apart" in lines[0]
+    assert "- eps 2: `gani` has no ATE (diverged)." in block
+    assert "refuted, so not compared: `gani` (step audit)" in block  # the frontier's own sentence
+    assert "against each defense" not in render_block("frontier results/frontier", [_frontier_folder()])
+
+
+@pytest.mark.parametrize("spec, message", [("frontier results/frontier eps=1", "the third part is ref=NAME"),
+                                            ("frontier results/frontier ref=mine", "no row of 'mine'")])
+def test_a_bad_frontier_spec_is_refused_naming_the_part(spec: str, message: str) -> None:
+    with pytest.raises(InputError, match=message):
+        render_block(spec, [_frontier_folder()])

@@ -62,7 +62,7 @@ def test_csv_has_the_design_columns_in_order_and_fractions_in_unit_interval() ->
                 "tra_auc_hi", "tra_auc_seeds", "tra_auc_seeds_lo", "tra_auc_seeds_hi", "tra_seeds_models",
                 "tra_success",
                 "tra_success_lo", "tra_success_hi", "tra_advantage", "tra_advantage_lo", "tra_advantage_hi", "tra_n",
-                "tra_p", "ate", "ate_sd", "ate_euclid", "rte", "vel_rmse", "seeds", "wall_s"]
+                "tra_p", "ate", "ate_sd", "ate_n", "ate_euclid", "rte", "vel_rmse", "seeds", "wall_s"]
     assert header[:len(required)] == required == list(views().columns)[:len(required)]
     table = build_table(golden_rows())
     for row in table:

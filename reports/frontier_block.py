@@ -1,0 +1,88 @@
+"""The privacy-utility frontier as a generated block (docs/findings.md, `frontier FOLDER [ref=NAME]`):
+per eps, every row's bank ATE with its 95 % interval and the setting tuning chose, next to what the
+step audit says of its claim; the frontier's sentences (reports/frontier.py); and, with `ref=NAME`,
+the difference between that defense's ATE and each other defense's at the same claimed eps, with
+its Welch interval (the paper's comparison: GANI against DP-SGD and GANI-DP at equal eps).
+
+Drawn from the kept folder's own rows only, like every generated block.
+"""
+from __future__ import annotations
+
+from reports.frontier import difference, frontier_sentences, mean_interval, num, refuted_by
+from reports.table import STALE_NOTE, Cell, markdown_table, number
+
+HEAD = ("eps", "defense", "tuned", "bank ATE, m [95 %]", "n", "per-step claim", "step audit's bound (ceiling)",
+        "step audit", "one-run audit")
+
+
+def _tuned(row: dict[str, Cell]) -> str:
+    return str(row.get("tuned") or "off (`--tune off`)")
+
+
+def _ate(row: dict[str, Cell]) -> str:
+    if num(row.get("ate")) is None:
+        return "diverged" if row.get("diverged") else "--"
+    ci = mean_interval(row)
+    return number(row["ate"]) + (f" [{number(ci[0])}, {number(ci[1])}]" if ci else "")
+
+
+def _n(row: dict[str, Cell]) -> str:
+    seeds = num(row.get("seeds"))
+    if seeds is not None and seeds > 1:
+        return f"{seeds:.0f} seeds"
+    n = num(row.get("ate_n"))
+    return f"{n:.0f} models" if n is not None else "--"
+
+
+def frontier_cells(row: dict[str, Cell]) -> list[str]:
+    eps = row.get("eps_target")
+    return [number(eps, 1) if isinstance(eps, int | float) else "--", f"`{row['defense']}`", _tuned(row), _ate(row),
+            _n(row), number(row.get("eps_step_claimed")),
+            f"{number(row.get('eps_lb_step'))} ({number(row.get('eps_lb_step_max'))})",
+            str(row.get("verdict_step") or "--"), str(row.get("verdict_onerun") or "--")]
+
+
+def comparisons(table: list[dict[str, Cell]], ref: str) -> list[str]:
+    """One line per eps at which `ref` has a row: its ATE minus each other defense's, with the interval."""
+    out = []
+    mine_eps = {float(r["eps_target"]) for r in table if r["defense"] == ref and r.get("eps_target") is not None}
+    for eps in sorted(mine_eps):
+        at = [r for r in table if r.get("eps_target") is not None and float(r["eps_target"]) == eps]
+        mine = next(r for r in at if r["defense"] == ref)
+        if num(mine.get("ate")) is None:
+            out.append(f"eps {eps:g}: `{ref}` has no ATE" + (" (diverged)" if mine.get("diverged") else "") + ".")
+            continue
+        parts = []
+        for other in (r for r in at if r is not mine):
+            d = difference(mine, other)
+            if d is None:
+                parts.append(f"`{other['defense']}`: no interval (" + ("diverged" if other.get("diverged")
+                                                                         else "too few models") + ")")
+                continue
+            told = f"`{ref}` lower" if d[2] < 0 else f"`{ref}` higher" if d[1] > 0 else "not told apart"
+            refuted = [f"`{r['defense']}`'s claim is refuted ({' and '.join(refuted_by(r))} audit)"
+                       for r in (mine, other) if refuted_by(r)]
+            parts.append(f"minus `{other['defense']}` {d[0]:+.2f} m [{d[1]:+.2f}, {d[2]:+.2f}] ({told}"
+                         + ("; " + ", ".join(refuted) if refuted else "") + ")")
+        out.append(f"eps {eps:g}: `{ref}` " + "; ".join(parts or ["has no other defense to compare with"]) + ".")
+    return out
+
+
+def frontier_block(table: list[dict[str, Cell]], source: str, *, ref: str | None, stale: bool) -> str:
+    """The generated block: the table by eps, the frontier's sentences, and the comparisons with `ref`."""
+    rows = sorted(table, key=lambda r: -1.0 if r.get("eps_target") is None else float(r["eps_target"]))
+    lines = [f"From the kept folders under `{source}` (how each was made: its NOTES.md). Bank ATE: the mean over "
+             "the bank's models (over the seeds where there are several), with Student's t 95 % interval of that "
+             "mean; `tuned`: the setting public-data tuning chose. The step audit's bound is on the per-step eps, "
+             "against the per-step claim.", "",
+             markdown_table(HEAD, [frontier_cells(r) for r in rows]).rstrip("\n"), "",
+             "At each eps, among the claims no audit refutes (error bars: the sd over seeds, else over the bank's "
+             "models):", ""]
+    lines += [f"- {s}" for s in frontier_sentences(table)] or ["- no row has an eps."]
+    if ref is not None:
+        lines += ["", f"`{ref}` against each defense at the same claimed eps (difference of bank ATE, Welch 95 % "
+                  f"interval; negative: `{ref}` navigates better):", ""]
+        lines += [f"- {s}" for s in comparisons(table, ref)] or [f"- no row of `{ref}` has an eps."]
+    if stale:
+        lines += ["", STALE_NOTE]
+    return "\n".join(lines) + "\n"
