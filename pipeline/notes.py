@@ -79,6 +79,33 @@ def _order(rows: list) -> list:
     return sorted(rows, key=key)
 
 
+def _refuse_shared_jobs(spec: str, folders: list[KeptFolder]) -> None:
+    """As `--report-only` merges: a job held by two folders has no one row."""
+    owner: dict[tuple, str] = {}
+    for f in folders:
+        for job in {(r.defense, r.eps_target, r.seed) for r in f.rows}:
+            if job in owner:
+                raise InputError(f"generated block {spec!r}: job {job} is in both {owner[job]} and {f.path}")
+            owner[job] = f.path
+
+
+def _frontier(spec: str, parts: list[str], chosen: list[KeptFolder], source: str) -> str:
+    """The frontier block: the folders run with public-data tuning, and those run without it beside them."""
+    if len(parts) == 3 and not parts[2].startswith("ref="):
+        raise InputError(f"generated block {spec!r}: the third part is ref=NAME")
+    ref = parts[2][4:] if len(parts) == 3 else None
+    tuned = [f for f in chosen if (f.config.get("tune") or {}).get("mode") == "public"]
+    off = [f for f in chosen if f not in tuned]
+    for group in (tuned, off):
+        _refuse_shared_jobs(spec, group)
+    main = tuned or off  # what the frontier is drawn from
+    if ref is not None and ref not in {r.defense for f in main for r in f.rows}:
+        raise InputError(f"generated block {spec!r}: no row of {ref!r} under {source}")
+    untuned = build_table(_order([r for f in off for r in f.rows])) if tuned else []
+    return frontier_block(build_table(_order([r for f in main for r in f.rows])), source, ref=ref,
+                          untuned=untuned, stale=any(not f.current for f in chosen))
+
+
 def render_block(spec: str, folders: list[KeptFolder]) -> str:
     """A block's body from its spec: `headline FOLDER [eps=E]` (the kept folders under FOLDER, only
     the jobs at eps E and those without eps), `grid FOLDER` (every job under FOLDER), `zoo FOLDER`
@@ -98,21 +125,10 @@ def render_block(spec: str, folders: list[KeptFolder]) -> str:
         raise InputError(f"generated block {spec!r}: no kept run folder under {source}")
     if parts[0] == "cost":  # times of one job made twice (before and after a change) stand side by side
         return cost_block(chosen, source)
-    owner: dict[tuple, str] = {}
-    for f in chosen:  # as `--report-only` merges: a job held by two folders has no one row
-        for job in {(r.defense, r.eps_target, r.seed) for r in f.rows}:
-            if job in owner:
-                raise InputError(f"generated block {spec!r}: job {job} is in both {owner[job]} and {f.path}")
-            owner[job] = f.path
+    if parts[0] == "frontier":  # a job tuned and the same job with --tune off stand side by side
+        return _frontier(spec, parts, chosen, source)
+    _refuse_shared_jobs(spec, chosen)
     rows = [r for f in chosen for r in f.rows]
-    if parts[0] == "frontier":
-        if len(parts) == 3 and not parts[2].startswith("ref="):
-            raise InputError(f"generated block {spec!r}: the third part is ref=NAME")
-        ref = parts[2][4:] if len(parts) == 3 else None
-        if ref is not None and ref not in {r.defense for r in rows}:
-            raise InputError(f"generated block {spec!r}: no row of {ref!r} under {source}")
-        stale = any(not f.current for f in chosen)
-        return frontier_block(build_table(_order(rows)), source, ref=ref, stale=stale)
     if len(parts) == 3:
         if not parts[2].startswith("eps="):
             raise InputError(f"generated block {spec!r}: the third part is eps=E")

@@ -68,9 +68,31 @@ def comparisons(table: list[dict[str, Cell]], ref: str) -> list[str]:
     return out
 
 
-def frontier_block(table: list[dict[str, Cell]], source: str, *, ref: str | None, stale: bool) -> str:
-    """The generated block: the table by eps, the frontier's sentences, and the comparisons with `ref`."""
-    rows = sorted(table, key=lambda r: -1.0 if r.get("eps_target") is None else float(r["eps_target"]))
+def against_untuned(table: list[dict[str, Cell]], untuned: list[dict[str, Cell]]) -> list[str]:
+    """One line per job run both tuned and with `--tune off`: the ATE of each, their ratio and difference."""
+    out = []
+    for off in untuned:
+        on = next((r for r in table if (r["defense"], r.get("eps_target")) == (off["defense"], off.get("eps_target"))),
+                  None)
+        if on is None:
+            continue
+        label = f"`{off['defense']}`" + (f" eps {float(off['eps_target']):g}" if off.get("eps_target") is not None
+                                         else "")
+        a, b = num(on.get("ate")), num(off.get("ate"))
+        if a is None or b is None:
+            out.append(f"{label}: no ATE to compare (" + ("tuned" if a is None else "`--tune off`") + " row)")
+            continue
+        d = difference(on, off)
+        out.append(f"{label}: tuned ({_tuned(on)}) {a:.2f} m against {b:.2f} m with `--tune off`, a ratio of "
+                   f"{a / b:.2f}" + (f"; difference {d[0]:+.2f} m [{d[1]:+.2f}, {d[2]:+.2f}]" if d else "") + ".")
+    return out
+
+
+def frontier_block(table: list[dict[str, Cell]], source: str, *, ref: str | None, stale: bool,
+                   untuned: list[dict[str, Cell]] | None = None) -> str:
+    """The generated block: the table by eps (then the rows run with `--tune off`, if any), the
+    frontier's sentences and the comparisons with `ref` (on `table` only), and tuned against untuned."""
+    rows = sorted(table, key=lambda r: -1.0 if r.get("eps_target") is None else float(r["eps_target"])) + list(untuned or [])
     lines = [f"From the kept folders under `{source}` (how each was made: its NOTES.md). Bank ATE: the mean over "
              "the bank's models (over the seeds where there are several), with Student's t 95 % interval of that "
              "mean; `tuned`: the setting public-data tuning chose. The step audit's bound is on the per-step eps, "
@@ -83,6 +105,9 @@ def frontier_block(table: list[dict[str, Cell]], source: str, *, ref: str | None
         lines += ["", f"`{ref}` against each defense at the same claimed eps (difference of bank ATE, Welch 95 % "
                   f"interval; negative: `{ref}` navigates better):", ""]
         lines += [f"- {s}" for s in comparisons(table, ref)] or [f"- no row of `{ref}` has an eps."]
+    if untuned:
+        lines += ["", "Each job run both tuned and with `--tune off` (the table's last rows):", ""]
+        lines += [f"- {s}" for s in against_untuned(table, untuned)] or ["- no job was run both ways."]
     if stale:
         lines += ["", STALE_NOTE]
     return "\n".join(lines) + "\n"

@@ -93,11 +93,14 @@ def test_the_ate_interval_covers_the_true_mean_95_percent_of_the_time() -> None:
     assert abs(hits / 2000 - 0.95) < 0.015  # binomial sd at n = 2000 is 0.005
 
 
-def _frontier_folder() -> KeptFolder:
+FRONTIER = (("none", None, 6.0, 0.5, None), ("gani", 1.0, 7.0, 0.5, 11.8), ("dpsgd", 1.0, 12.0, 0.6, 0.1),
+            ("gani-dp", 1.0, 7.3, 0.6, 0.2), ("gani", 2.0, None, None, None), ("dpsgd", 2.0, 9.0, 0.5, 0.2))
+
+
+def _frontier_folder(jobs: tuple = FRONTIER, *, path: str = "results/frontier", tune: str = "off",
+                     chosen: str = "") -> KeptFolder:
     rows = []
-    for defense, eps, ate, sd, lb in (("none", None, 6.0, 0.5, None), ("gani", 1.0, 7.0, 0.5, 11.8),
-                                      ("dpsgd", 1.0, 12.0, 0.6, 0.1), ("gani-dp", 1.0, 7.3, 0.6, 0.2),
-                                      ("gani", 2.0, None, None, None), ("dpsgd", 2.0, 9.0, 0.5, 0.2)):
+    for defense, eps, ate, sd, lb in jobs:
         def add(component: str, metric: str, value: float | str, defense: str = defense,
                 eps: float | None = eps) -> None:
             rows.append(Row(defense=defense, eps_target=eps, seed=0, component=component, metric=metric, value=value))
@@ -111,7 +114,9 @@ def _frontier_folder() -> KeptFolder:
         if lb is not None:
             add("audit.step", "eps_lb", lb)
             add("audit.step", "verdict", "violated" if lb > 3 else "inconclusive")
-    return KeptFolder(path="results/frontier", config={"profile": "default"}, provenance={"commit": "abc"},
+        if chosen:
+            add("tuning", "tuned", chosen)
+    return KeptFolder(path=path, config={"profile": "default", "tune": {"mode": tune}}, provenance={"commit": "abc"},
                       rows=tuple(rows), differs=())
 
 
@@ -133,3 +138,17 @@ def test_the_frontier_block_shows_intervals_and_compares_the_reference_at_equal_
 def test_a_bad_frontier_spec_is_refused_naming_the_part(spec: str, message: str) -> None:
     with pytest.raises(InputError, match=message):
         render_block(spec, [_frontier_folder()])
+
+
+def test_a_job_run_tuned_and_with_tune_off_stands_beside_itself_and_the_frontier_reads_the_tuned() -> None:
+    tuned = _frontier_folder(path="results/frontier/tuned", tune="public", chosen="lr=0.01, C=16")
+    off = _frontier_folder((("dpsgd", 1.0, 14.0, 0.6, 0.1),), path="results/frontier/untuned")
+    block = render_block("frontier results/frontier ref=gani", [tuned, off])
+    table_lines = [line for line in block.splitlines() if line.startswith("| ")]
+    assert table_lines[-1].startswith("| 1.0 | `dpsgd` | off (`--tune off`) | 14.00 [")  # the untuned rows come last
+    assert "| 1.0 | `dpsgd` | lr=0.01, C=16 | 12.00 [" in block
+    assert "- `dpsgd` eps 1: tuned (lr=0.01, C=16) 12.00 m against 14.00 m with `--tune off`, a ratio of 0.86; " \
+           "difference -2.00 m [" in block
+    assert "minus `dpsgd` -5.00 m [" in block  # the comparison reads the tuned dpsgd, not the untuned one
+    with pytest.raises(InputError, match="is in both"):  # two tuned folders holding one job still clash
+        render_block("frontier results/frontier", [tuned, _frontier_folder(path="results/frontier/b", tune="public")])
