@@ -1,9 +1,13 @@
-"""Exact binomial intervals (Clopper-Pearson), shared by `attacks` and `reports`.
+"""Exact binomial intervals (Clopper-Pearson) and t intervals of a mean and of a difference of two
+means (Student, Welch), shared by `attacks` and `reports`.
 
 Clopper and Pearson (1934), "The use of confidence or fiducial limits illustrated in the case of
 the binomial", Biometrika 26(4): the bounds are quantiles of Beta distributions. Two-sided for
-reported rates, one-sided for the audits' error rates (docs/audits.md section 2). They live in
-`core` because `reports` may not import `attacks` (tests/test_layering.py).
+reported rates, one-sided for the audits' error rates (docs/audits.md section 2). Welch (1947),
+"The generalization of 'Student's' problem when several different population variances are
+involved", Biometrika 34: the difference of two means with unequal variances, its degrees of
+freedom by the Welch-Satterthwaite formula. They live in `core` because `reports` may not import
+`attacks` (tests/test_layering.py).
 """
 from __future__ import annotations
 
@@ -40,3 +44,22 @@ def clopper_pearson(k: int | np.ndarray, n: int | np.ndarray, alpha: float = 0.0
     if lo.ndim == 0:
         return float(lo), float(hi)
     return lo, hi
+
+
+def t_interval(mean: float, sd: float, n: int, level: float = 0.95) -> tuple[float, float]:
+    """Student's t interval of a mean from n >= 2 draws with sample sd `sd`."""
+    half = float(stats.t.ppf(0.5 + level / 2, n - 1)) * sd / np.sqrt(n)
+    return mean - half, mean + half
+
+
+def welch_interval(a: tuple[float, float, int], b: tuple[float, float, int],
+                   level: float = 0.95) -> tuple[float, float, float]:
+    """(mean_a - mean_b, lo, hi) from two samples' (mean, sd, n >= 2): Welch's interval."""
+    (ma, sa, na), (mb, sb, nb) = a, b
+    va, vb = sa * sa / na, sb * sb / nb
+    d = ma - mb
+    if va + vb == 0:
+        return d, d, d
+    dof = (va + vb) ** 2 / (va * va / (na - 1) + vb * vb / (nb - 1))  # Welch-Satterthwaite
+    half = float(stats.t.ppf(0.5 + level / 2, dof)) * float(np.sqrt(va + vb))
+    return d, d - half, d + half

@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 from collections import defaultdict
 
-from scipy import stats
+from core.intervals import t_interval, welch_interval
 
 Cell = float | str | None  # a table cell, as reports/table.py builds them
 REFUTED = "violated"
@@ -46,28 +46,15 @@ def spread(row: dict[str, Cell]) -> tuple[float, float, int] | None:
 
 
 def mean_interval(row: dict[str, Cell], level: float = 0.95) -> tuple[float, float] | None:
-    """Student's t interval of the row's mean ATE."""
+    """Student's t interval of the row's mean ATE (core/intervals.py)."""
     s = spread(row)
-    if s is None:
-        return None
-    mean, sd, n = s
-    half = float(stats.t.ppf(0.5 + level / 2, n - 1)) * sd / math.sqrt(n)
-    return mean - half, mean + half
+    return None if s is None else t_interval(*s, level=level)
 
 
 def difference(a: dict[str, Cell], b: dict[str, Cell], level: float = 0.95) -> tuple[float, float, float] | None:
-    """(a - b, lo, hi): the difference of two rows' mean ATE with its Welch t interval."""
+    """(a - b, lo, hi): the difference of two rows' mean ATE with its Welch t interval (core/intervals.py)."""
     sa, sb = spread(a), spread(b)
-    if sa is None or sb is None:
-        return None
-    (ma, da, na), (mb, db, nb) = sa, sb
-    va, vb = da * da / na, db * db / nb
-    d = ma - mb
-    if va + vb == 0:
-        return d, d, d
-    dof = (va + vb) ** 2 / (va * va / (na - 1) + vb * vb / (nb - 1))  # Welch-Satterthwaite
-    half = float(stats.t.ppf(0.5 + level / 2, dof)) * math.sqrt(va + vb)
-    return d, d - half, d + half
+    return None if sa is None or sb is None else welch_interval(sa, sb, level=level)
 
 
 def refuted_by(row: dict[str, Cell]) -> list[str]:

@@ -92,7 +92,8 @@ def frontier_block(table: list[dict[str, Cell]], source: str, *, ref: str | None
                    untuned: list[dict[str, Cell]] | None = None) -> str:
     """The generated block: the table by eps (then the rows run with `--tune off`, if any), the
     frontier's sentences and the comparisons with `ref` (on `table` only), and tuned against untuned."""
-    rows = sorted(table, key=lambda r: -1.0 if r.get("eps_target") is None else float(r["eps_target"])) + list(untuned or [])
+    by_eps = sorted(table, key=lambda r: -1.0 if r.get("eps_target") is None else float(r["eps_target"]))
+    rows = by_eps + list(untuned or [])
     lines = [f"From the kept folders under `{source}` (how each was made: its NOTES.md). Bank ATE: the mean over "
              "the bank's models (over the seeds where there are several), with Student's t 95 % interval of that "
              "mean; `tuned`: the setting public-data tuning chose. The step audit's bound is on the per-step eps, "
