@@ -11,12 +11,20 @@ from __future__ import annotations
 from reports.frontier import difference, frontier_sentences, mean_interval, num, refuted_by
 from reports.table import STALE_NOTE, Cell, markdown_table, number
 
-HEAD = ("eps", "defense", "tuned", "bank ATE, m [95 %]", "n", "per-step claim", "step audit's bound (ceiling)",
-        "step audit", "one-run audit")
+HEAD = ("eps", "defense", "tuned", "its search", "bank ATE, m [95 %]", "n", "per-step claim",
+        "step audit's bound (ceiling)", "step audit", "one-run audit")
 
 
 def _tuned(row: dict[str, Cell]) -> str:
     return str(row.get("tuned") or "off (`--tune off`)")
+
+
+def _search(row: dict[str, Cell]) -> str:
+    """The search behind the setting: its trials, the failed ones, and its wall time."""
+    trials = num(row.get("tune_trials"))
+    if trials is None:
+        return "--"
+    return f"{trials:.0f} trials, {num(row.get('tune_failed')) or 0:.0f} failed, {number(row.get('tune_s'), 0)} s"
 
 
 def _ate(row: dict[str, Cell]) -> str:
@@ -36,8 +44,8 @@ def _n(row: dict[str, Cell]) -> str:
 
 def frontier_cells(row: dict[str, Cell]) -> list[str]:
     eps = row.get("eps_target")
-    return [number(eps, 1) if isinstance(eps, int | float) else "--", f"`{row['defense']}`", _tuned(row), _ate(row),
-            _n(row), number(row.get("eps_step_claimed")),
+    return [number(eps, 1) if isinstance(eps, int | float) else "--", f"`{row['defense']}`", _tuned(row),
+            _search(row), _ate(row), _n(row), number(row.get("eps_step_claimed")),
             f"{number(row.get('eps_lb_step'))} ({number(row.get('eps_lb_step_max'))})",
             str(row.get("verdict_step") or "--"), str(row.get("verdict_onerun") or "--")]
 
@@ -96,7 +104,8 @@ def frontier_block(table: list[dict[str, Cell]], source: str, *, ref: str | None
     rows = by_eps + list(untuned or [])
     lines = [f"From the kept folders under `{source}` (how each was made: its NOTES.md). Bank ATE: the mean over "
              "the bank's models (over the seeds where there are several), with Student's t 95 % interval of that "
-             "mean; `tuned`: the setting public-data tuning chose. The step audit's bound is on the per-step eps, "
+             "mean; `tuned`: the setting public-data tuning chose, after its search (a failed trial diverged; "
+             "the wall time of the whole search). The step audit's bound is on the per-step eps, "
              "against the per-step claim.", "",
              markdown_table(HEAD, [frontier_cells(r) for r in rows]).rstrip("\n"), "",
              "At each eps, among the claims no audit refutes (error bars: the sd over seeds, else over the bank's "

@@ -116,13 +116,16 @@ def _frontier_folder(jobs: tuple = FRONTIER, *, path: str = "results/frontier", 
             add("audit.step", "verdict", "violated" if lb > 3 else "inconclusive")
         if chosen:
             add("tuning", "tuned", chosen)
+            add("tuning", "trials", 8.0)
+            add("tuning", "failed_trials", 1.0)
+            add("run", "time_tune_s", 412.4)
     return KeptFolder(path=path, config={"profile": "default", "tune": {"mode": tune}}, provenance={"commit": "abc"},
                       rows=tuple(rows), differs=())
 
 
 def test_the_frontier_block_shows_intervals_and_compares_the_reference_at_equal_eps() -> None:
     block = render_block("frontier results/frontier ref=gani", [_frontier_folder()])
-    assert "| 1.0 | `dpsgd` | off (`--tune off`) | 12.00 [" in block and "| 4 models |" in block
+    assert "| 1.0 | `dpsgd` | off (`--tune off`) | -- | 12.00 [" in block and "| 4 models |" in block
     lines = [line for line in block.splitlines() if line.startswith("- eps 1: `gani` minus")]
     assert len(lines) == 1
     assert "minus `dpsgd` -5.00 m [" in lines[0]
@@ -145,8 +148,8 @@ def test_a_job_run_tuned_and_with_tune_off_stands_beside_itself_and_the_frontier
     off = _frontier_folder((("dpsgd", 1.0, 14.0, 0.6, 0.1),), path="results/frontier/untuned")
     block = render_block("frontier results/frontier ref=gani", [tuned, off])
     table_lines = [line for line in block.splitlines() if line.startswith("| ")]
-    assert table_lines[-1].startswith("| 1.0 | `dpsgd` | off (`--tune off`) | 14.00 [")  # the untuned rows come last
-    assert "| 1.0 | `dpsgd` | lr=0.01, C=16 | 12.00 [" in block
+    assert table_lines[-1].startswith("| 1.0 | `dpsgd` | off (`--tune off`) | -- | 14.00 [")  # untuned last
+    assert "| 1.0 | `dpsgd` | lr=0.01, C=16 | 8 trials, 1 failed, 412 s | 12.00 [" in block
     assert "- `dpsgd` eps 1: tuned (lr=0.01, C=16) 12.00 m against 14.00 m with `--tune off`, a ratio of 0.86; " \
            "difference -2.00 m [" in block
     assert "minus `dpsgd` -5.00 m [" in block  # the comparison reads the tuned dpsgd, not the untuned one
