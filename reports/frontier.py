@@ -32,14 +32,19 @@ def bar(row: dict[str, Cell]) -> float | None:
     return num(row.get("ate_std")) if num(row.get("ate_std")) is not None else num(row.get("ate_sd"))
 
 
-def spread(row: dict[str, Cell]) -> tuple[float, float, int] | None:
-    """(mean, sd, n) a row's ATE interval rests on: over its seeds when it has several, else over its
-    bank's models; None without an ATE, a finite sd or two of them."""
-    mean, seeds = num(row.get("ate")), num(row.get("seeds"))
+def draws(row: dict[str, Cell]) -> tuple[str, float | None, float | None]:
+    """What a row's ATE spreads over: ("seeds", sd, n) when it has several seeds, else ("models", sd, n)
+    over its bank."""
+    seeds = num(row.get("seeds"))
     if seeds is not None and seeds > 1:
-        sd, n = num(row.get("ate_std")), seeds
-    else:
-        sd, n = num(row.get("ate_sd")), num(row.get("ate_n"))
+        return "seeds", num(row.get("ate_std")), seeds
+    return "models", num(row.get("ate_sd")), num(row.get("ate_n"))
+
+
+def spread(row: dict[str, Cell]) -> tuple[float, float, int] | None:
+    """(mean, sd, n) a row's ATE interval rests on (`draws`); None without an ATE, a finite sd or two
+    draws."""
+    mean, (_, sd, n) = num(row.get("ate")), draws(row)
     if mean is None or sd is None or n is None or n < 2:
         return None
     return mean, sd, int(n)

@@ -8,7 +8,7 @@ Drawn from the kept folder's own rows only, like every generated block.
 """
 from __future__ import annotations
 
-from reports.frontier import difference, frontier_sentences, mean_interval, num, refuted_by
+from reports.frontier import difference, draws, frontier_sentences, mean_interval, num, refuted_by
 from reports.table import STALE_NOTE, Cell, markdown_table, number
 
 HEAD = ("eps", "defense", "tuned", "its search", "bank ATE, m [95 %]", "n", "per-step claim",
@@ -35,11 +35,12 @@ def _ate(row: dict[str, Cell]) -> str:
 
 
 def _n(row: dict[str, Cell]) -> str:
-    seeds = num(row.get("seeds"))
-    if seeds is not None and seeds > 1:
-        return f"{seeds:.0f} seeds"
-    n = num(row.get("ate_n"))
-    return f"{n:.0f} models" if n is not None else "--"
+    what, _, n = draws(row)
+    return f"{n:.0f} {what}" if n is not None else "--"
+
+
+def _diff(d: tuple[float, float, float]) -> str:
+    return f"{d[0]:+.2f} m [{d[1]:+.2f}, {d[2]:+.2f}]"
 
 
 def frontier_cells(row: dict[str, Cell]) -> list[str]:
@@ -70,7 +71,7 @@ def comparisons(table: list[dict[str, Cell]], ref: str) -> list[str]:
             told = f"`{ref}` lower" if d[2] < 0 else f"`{ref}` higher" if d[1] > 0 else "not told apart"
             refuted = [f"`{r['defense']}`'s claim is refuted ({' and '.join(refuted_by(r))} audit)"
                        for r in (mine, other) if refuted_by(r)]
-            parts.append(f"minus `{other['defense']}` {d[0]:+.2f} m [{d[1]:+.2f}, {d[2]:+.2f}] ({told}"
+            parts.append(f"minus `{other['defense']}` {_diff(d)} ({told}"
                          + ("; " + ", ".join(refuted) if refuted else "") + ")")
         out.append(f"eps {eps:g}: `{ref}` " + "; ".join(parts or ["has no other defense to compare with"]) + ".")
     return out
@@ -92,7 +93,7 @@ def against_untuned(table: list[dict[str, Cell]], untuned: list[dict[str, Cell]]
             continue
         d = difference(on, off)
         out.append(f"{label}: tuned ({_tuned(on)}) {a:.2f} m against {b:.2f} m with `--tune off`, a ratio of "
-                   f"{a / b:.2f}" + (f"; difference {d[0]:+.2f} m [{d[1]:+.2f}, {d[2]:+.2f}]" if d else "") + ".")
+                   f"{a / b:.2f}" + (f"; difference {_diff(d)}" if d else "") + ".")
     return out
 
 
