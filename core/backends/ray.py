@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
+import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,8 @@ from core.errors import InputError
 
 log = logging.getLogger(__name__)
 ROOT = Path(__file__).resolve().parents[2]  # this checkout: a local Ray's workers import the driver's code
+CANCEL_WITHIN_S = 10.0  # how long a stop keeps cancelling tasks that have not ended
+CANCEL_POLL_S = 0.5  # between two rounds of cancels
 
 
 def _ray_call(task: Task, context: Any, item: Any, threads: int, levels: dict[str, int], sink: Any) -> Any:
@@ -47,6 +50,26 @@ def _drain(queue: Any, stop: threading.Event) -> None:
         except BaseException:  # noqa: BLE001 -- the queue's actor is gone (Ray shut down, which raises
             return  # SystemExit in this thread): nothing more comes
         dispatch(record)
+
+
+def _cancel(ray: Any, refs: list[Any], *, within_s: float = CANCEL_WITHIN_S) -> list[Any]:
+    """Cancel `refs` (and their children) and return those still unresolved after `within_s`.
+
+    One `ray.cancel` can be lost: a cancel that reaches a task while Ray is handing it to a worker is
+    dropped, and the task then runs to its end (seen on CI: a task cancelled before it started still
+    wrote its file). So the cancel is repeated for every task that has not ended, cancelled or
+    finished, until all have or the time is up; cancelling an ended task does nothing."""
+    deadline = time.monotonic() + within_s
+    left = list(refs)
+    while left:
+        for r in left:
+            ray.cancel(r, force=True, recursive=True)
+        _, left = ray.wait(left, num_returns=len(left), timeout=CANCEL_POLL_S)
+        if time.monotonic() >= deadline:
+            if left:
+                log.warning("ray: %d task(s) did not stop within %.0f s of being cancelled", len(left), within_s)
+            break
+    return left
 
 
 def _import_ray() -> Any:
@@ -111,8 +134,7 @@ class RayBackend(Backend):
                 for r in done:
                     yield index[r], ray.get(r)
         except BaseException:  # Ctrl-C, an error, or the caller stopped early: stop the rest
-            for r in pending:
-                ray.cancel(r, force=True, recursive=True)
+            _cancel(ray, pending)
             raise
 
     def _sink(self) -> Any:
