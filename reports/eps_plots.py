@@ -209,9 +209,11 @@ def frontier_series(table: list[dict[str, Cell]]) -> dict[str, list[dict[str, An
 def frontier_plot(table: list[dict[str, Cell]], path: Path) -> bool:
     """frontier.png: ATE against the claimed eps (left, log axis) and against the step audit's lower
     bound (right; hollow marks the per-step claim, a triangle a bound at its ceiling, the dotted line
-    the ceiling). False (nothing written) when no row with an eps has an ATE."""
+    the ceiling; an x at the top, a row whose training diverged). False (nothing written) when no row
+    with an eps has an ATE or diverged."""
     series = frontier_series(table)
-    if not series:
+    lost = [r for r in table if r.get("eps_target") is not None and r.get("diverged") and num(r.get("ate")) is None]
+    if not series and not lost:
         return False
     fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
     for i, (d, rows) in enumerate(series.items()):
@@ -230,6 +232,14 @@ def frontier_plot(table: list[dict[str, Cell]], path: Path) -> bool:
             if claim is not None:
                 right.plot([claim, lb], [y, y], color=colour, lw=0.8)
                 right.plot([claim], [y], marker="o", mfc="none", color=colour, ls="none")
+    for i, r in enumerate(lost):  # no ATE to draw: an x at the top, at its claim and at its audited eps
+        for ax, x in ((left, num(r.get("eps_claimed")) or float(r["eps_target"])), (right, num(r.get("eps_lb_step")))):
+            if x is None:
+                continue
+            ax.plot([x], [0.96], marker="x", color="k", ms=8, ls="none", transform=ax.get_xaxis_transform(),
+                    label="training diverged (no ATE)" if i == 0 else None)
+            ax.annotate(str(r["defense"]), (x, 0.96), xycoords=ax.get_xaxis_transform(), xytext=(4, -3),
+                        textcoords="offset points", fontsize=7)
     ceilings = sorted({c for c in (num(r.get("eps_lb_step_max")) for r in table) if c is not None})
     for j, c in enumerate(ceilings):
         right.axvline(c, color="grey", ls=":", lw=0.8, label="the step audit's ceiling" if j == 0 else None)
@@ -242,7 +252,7 @@ def frontier_plot(table: list[dict[str, Cell]], path: Path) -> bool:
             ax.axhline(sum(naive) / len(naive), color="grey", ls="-.", label="constant-speed baseline")
     left.set(xscale="log", yscale="log", xlabel="claimed eps (whole run)", ylabel="ATE, bank mean (m)",
              title="utility at the claimed eps")
-    _eps_ticks(left, series_eps=[float(r["eps_target"]) for rows in series.values() for r in rows])
+    _eps_ticks(left, series_eps=[float(r["eps_target"]) for rows in [*series.values(), lost] for r in rows])
     for set_formatter in (left.yaxis.set_major_formatter, left.yaxis.set_minor_formatter):
         set_formatter(LogFormatter())
     right.set(xlabel="audited per-step eps: step audit's lower bound (hollow: the per-step claim)",

@@ -117,7 +117,7 @@ def frontier_block(table: list[dict[str, Cell]], source: str, *, ref: str | None
                   f"interval; negative: `{ref}` navigates better):", ""]
         lines += [f"- {s}" for s in comparisons(table, ref)] or [f"- no row of `{ref}` has an eps."]
     if untuned:
-        lines += ["", "Each job run both tuned and with `--tune off` (the table's last rows):", ""]
+        lines += ["", "The jobs run both tuned and with `--tune off` (the table's last rows):", ""]
         lines += [f"- {s}" for s in against_untuned(table, untuned)] or ["- no job was run both ways."]
     if stale:
         lines += ["", STALE_NOTE]

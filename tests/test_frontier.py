@@ -54,6 +54,25 @@ def test_the_plot_has_both_panels_and_is_skipped_without_an_eps(tmp_path: Path) 
     assert (left < 128).mean() > 0.01 and (right < 128).mean() > 0.01  # both panels drew ink
 
 
+def test_a_diverged_row_is_marked_at_the_top_of_both_panels(tmp_path: Path) -> None:
+    """A defense whose training diverged has no ATE; the figure still shows it (an x at the top of each
+    panel), and a grid where every row diverged still gets its figure."""
+    lost = row("g", 0.5, None, None, diverged="target at epoch 2", eps_lb_step=8.0)
+    assert frontier_plot([lost], tmp_path / "lost.png")
+    table = [row("none", None, 5.0)] + [row("x", e, 12.0 * e ** -0.3) for e in (1.0, 2.0, 4.0)]
+    frontier_plot(table, tmp_path / "kept.png")
+    frontier_plot(table + [lost], tmp_path / "both.png")
+    kept, both = (np.asarray(Image.open(tmp_path / f).convert("L"), dtype=float) for f in ("kept.png", "both.png"))
+
+    def ink_at_top(img: np.ndarray) -> list[int]:  # inside each panel, below its title: the x marks and names
+        h, w = img.shape
+        top = img[int(0.08 * h): int(0.2 * h)]
+        panels = (slice(0, int(0.40 * w)), slice(int(0.45 * w), int(0.80 * w)))
+        return [int((top[:, panel] < 128).sum()) for panel in panels]
+
+    assert all(b > k + 20 for b, k in zip(ink_at_top(both), ink_at_top(kept), strict=True))
+
+
 def test_the_headline_row_names_the_tuned_setting() -> None:
     from reports.headline import headline_cells
     assert headline_cells({**row("dpsgd", 1.0, 9.0), "tuned": "lr=0.01, C=16"})[0] == "`dpsgd` (lr=0.01, C=16)"
