@@ -250,11 +250,13 @@ def frontier_plot(table: list[dict[str, Cell]], path: Path) -> bool:
         naive = [num(r.get("ate_naive")) for r in table if num(r.get("ate_naive")) is not None]
         if naive:
             ax.axhline(sum(naive) / len(naive), color="grey", ls="-.", label="constant-speed baseline")
-    left.set(xscale="log", yscale="log", xlabel="claimed eps (whole run)", ylabel="ATE, bank mean (m)",
+    left.set(xscale="log", xlabel="claimed eps (whole run)", ylabel="ATE, bank mean (m)",
              title="utility at the claimed eps")
     _eps_ticks(left, series_eps=[float(r["eps_target"]) for rows in [*series.values(), lost] for r in rows])
-    for set_formatter in (left.yaxis.set_major_formatter, left.yaxis.set_minor_formatter):
-        set_formatter(LogFormatter())
+    if any(num(r.get(c)) for r in table for c in ("ate", "ate_naive")):  # a log axis needs an ATE to scale
+        left.set_yscale("log")
+        for set_formatter in (left.yaxis.set_major_formatter, left.yaxis.set_minor_formatter):
+            set_formatter(LogFormatter())
     right.set(xlabel="audited per-step eps: step audit's lower bound (hollow: the per-step claim)",
               title="utility at the audited eps")
     handles, _ = right.get_legend_handles_labels()

@@ -58,7 +58,7 @@ def test_a_diverged_row_is_marked_at_the_top_of_both_panels(tmp_path: Path) -> N
     """A defense whose training diverged has no ATE; the figure still shows it (an x at the top of each
     panel), and a grid where every row diverged still gets its figure."""
     lost = row("g", 0.5, None, None, diverged="target at epoch 2", eps_lb_step=8.0)
-    assert frontier_plot([lost], tmp_path / "lost.png")
+    assert frontier_plot([{**lost, "ate_naive": None}], tmp_path / "lost.png")  # no ATE at all: a linear axis
     table = [row("none", None, 5.0)] + [row("x", e, 12.0 * e ** -0.3) for e in (1.0, 2.0, 4.0)]
     frontier_plot(table, tmp_path / "kept.png")
     frontier_plot(table + [lost], tmp_path / "both.png")
