@@ -128,11 +128,15 @@ def _mark_diverged(ax: plt.Axes, rows: list[Row], source: tuple[str, str]) -> li
     lost = sorted({(r.defense, float(r.eps_target)) for r in rows if (r.component, r.metric) == DIVERGED
                    and r.eps_target is not None and (r.defense, r.eps_target) not in measured})
     for i, (d, e) in enumerate(lost):
-        ax.plot([e], [0.96], marker="x", color="k", ms=8, ls="none", transform=ax.get_xaxis_transform(),
-                label="training diverged" if i == 0 else None)
-        ax.annotate(d, (e, 0.96), xycoords=ax.get_xaxis_transform(), xytext=(4, -3), textcoords="offset points",
-                    fontsize=7)
+        _x_at_top(ax, e, d, label="training diverged" if i == 0 else None)
     return [e for _, e in lost]
+
+
+def _x_at_top(ax: plt.Axes, x: float, name: str, *, label: str | None) -> None:
+    """An x near the top of `ax` at `x`, named: a value that cannot be drawn because training diverged."""
+    ax.plot([x], [0.96], marker="x", color="k", ms=8, ls="none", transform=ax.get_xaxis_transform(), label=label)
+    ax.annotate(name, (x, 0.96), xycoords=ax.get_xaxis_transform(), xytext=(4, -3), textcoords="offset points",
+                fontsize=7)
 
 
 def _eps_ticks(ax: plt.Axes, *, series_eps: list[float]) -> None:
@@ -234,12 +238,8 @@ def frontier_plot(table: list[dict[str, Cell]], path: Path) -> bool:
                 right.plot([claim], [y], marker="o", mfc="none", color=colour, ls="none")
     for i, r in enumerate(lost):  # no ATE to draw: an x at the top, at its claim and at its audited eps
         for ax, x in ((left, num(r.get("eps_claimed")) or float(r["eps_target"])), (right, num(r.get("eps_lb_step")))):
-            if x is None:
-                continue
-            ax.plot([x], [0.96], marker="x", color="k", ms=8, ls="none", transform=ax.get_xaxis_transform(),
-                    label="training diverged (no ATE)" if i == 0 else None)
-            ax.annotate(str(r["defense"]), (x, 0.96), xycoords=ax.get_xaxis_transform(), xytext=(4, -3),
-                        textcoords="offset points", fontsize=7)
+            if x is not None:
+                _x_at_top(ax, x, str(r["defense"]), label="training diverged (no ATE)" if i == 0 else None)
     ceilings = sorted({c for c in (num(r.get("eps_lb_step_max")) for r in table) if c is not None})
     for j, c in enumerate(ceilings):
         right.axvline(c, color="grey", ls=":", lw=0.8, label="the step audit's ceiling" if j == 0 else None)

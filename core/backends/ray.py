@@ -66,9 +66,9 @@ def _cancel(ray: Any, refs: list[Any], *, within_s: float = CANCEL_WITHIN_S) -> 
             ray.cancel(r, force=True, recursive=True)
         _, left = ray.wait(left, num_returns=len(left), timeout=CANCEL_POLL_S)
         if time.monotonic() >= deadline:
-            if left:
-                log.warning("ray: %d task(s) did not stop within %.0f s of being cancelled", len(left), within_s)
             break
+    if left:
+        log.warning("ray: %d task(s) did not stop within %.0f s of being cancelled", len(left), within_s)
     return left
 
 
