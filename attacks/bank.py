@@ -129,9 +129,9 @@ def _train_task(context: tuple, i: int) -> TrainingDiverged | None:
 
 def bank_diverged(failed: list[TrainingDiverged], k: int) -> TrainingDiverged:
     """One error for a bank with diverged models, led by the lowest-numbered one (the same whatever
-    order the tasks finished in): 'shadow 4 (first of 2 of 8 models)'."""
+    order the tasks finished in): 'shadow 4 (first of 2 diverged models of 8)'."""
     first = failed[0]
-    model = first.model if len(failed) == 1 else f"{first.model} (first of {len(failed)} of {k} models)"
+    model = first.model if len(failed) == 1 else f"{first.model} (first of {len(failed)} diverged models of {k})"
     listed = "; ".join(str(e) for e in failed)
     return TrainingDiverged(f"{len(failed)} of {k} models diverged: {listed}", model, first.epoch, first.step,
                             first.loss)

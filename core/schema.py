@@ -26,6 +26,7 @@ TRA_SEEDS = "tra.seeds"  # the calibrated trajectory scores pooled over a row's 
 AUDIT_STEP = "audit.step"  # the step-level audit
 AUDIT_ONERUN = "audit.onerun"  # the one-run audit
 TUNING = "tuning"  # public-data tuning of the job's defense (pipeline/tune.py)
+TUNING_TRIAL = "tuning.trial"  # one search trial: metrics "<i>.setting" (text), "<i>.val_ate", "<i>.failed"
 
 
 def mia_component(attack: str, scope: str, level: str) -> str:
@@ -61,6 +62,11 @@ MIA_AUC_LO = (MIA_BEST, "auc_lo")
 MIA_AUC_HI = (MIA_BEST, "auc_hi")
 PRIVACY_UNIT = (GUARANTEE, "privacy_unit")
 TUNED = (TUNING, "tuned")  # text: the chosen setting ("C=4, lr=0.01"), or "untuned"
+
+
+def trial_metric(i: int, what: str) -> str:
+    """A search trial's row metric: what is "setting", "val_ate" or "failed"."""
+    return f"{i}.{what}"
 
 # -- plot arrays of one row (arrays.pt) ----------------------------------------------------------------
 ARRAY_ROC = "roc"  # {(attack, level): (fpr, tpr)}

@@ -104,7 +104,17 @@ def tuning_measures(tuned: Tuned | None) -> list[Measure]:
     if tuned is None:
         return []
     finite = [t.ate for t in tuned.trials if np.isfinite(t.ate)]
-    return [Measure(*schema.TUNED, tuned.label()),
+    lead = tuned.lead()
+    lead_rows = [] if lead is None else [Measure(schema.TUNING, "lead", lead.mean, "m"),
+                                         Measure(schema.TUNING, "lead_lo", lead.lo, "m"),
+                                         Measure(schema.TUNING, "lead_hi", lead.hi, "m")]
+    trial_rows = []
+    for i, t in enumerate(tuned.trials):
+        trial_rows += [Measure(schema.TUNING_TRIAL, schema.trial_metric(i, "setting"), tuned.setting_label(t.setting)),
+                       Measure(schema.TUNING_TRIAL, schema.trial_metric(i, "val_ate"), t.ate, "m")]
+        if t.failed:
+            trial_rows.append(Measure(schema.TUNING_TRIAL, schema.trial_metric(i, "failed"), t.failed))
+    return [*lead_rows, *trial_rows, Measure(*schema.TUNED, tuned.label()),
             Measure(schema.TUNING, "trials", float(len(tuned.trials))),
             Measure(schema.TUNING, "failed_trials", float(sum(1 for t in tuned.trials if t.failed))),
             Measure(schema.TUNING, "val_ate", float(min(finite)) if finite else float("nan"), "m"),

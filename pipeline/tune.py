@@ -37,6 +37,7 @@ from core.backends import LOCAL, Backend
 from core.cache import Cache
 from core.config import Config, require
 from core.errors import ConfigError, InputError, TrainingDiverged
+from core.intervals import t_interval
 from core.seeds import derive, np_rng
 from defenses import DefenseSpec
 from defenses.base import Defense
@@ -131,6 +132,19 @@ class Trial:
     setting: Setting
     ate: float  # tuning-validation ATE in m; inf when the training diverged
     failed: str = ""  # where it diverged
+    per_recording: tuple[float, ...] = ()  # the ATE of each tuning-validation recording, in their order
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Lead:
+    """How far the chosen trial's validation ATE is below the runner-up's (m), paired over the n
+    tuning-validation recordings, with a t 95% interval: an interval that holds 0 says the search
+    could not tell its two best settings apart on the recordings it scores."""
+
+    mean: float
+    lo: float
+    hi: float
+    n: int
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -154,9 +168,24 @@ class Tuned:
             return "untuned"
         if not self.setting:
             return "failed: every trial diverged"
+        return self.setting_label(self.setting)
+
+    def setting_label(self, setting: Setting) -> str:
+        """One setting in the space's short names: "lr=0.01, C=4"."""
         short = {t.key: t.short for t in self.space}
-        return ", ".join(f"{short[k]}={v:g}" if isinstance(v, float) else f"{short[k]}={v}"
-                         for k, v in self.setting.items())
+        return ", ".join(f"{short.get(k, k)}={v:g}" if isinstance(v, float) else f"{short.get(k, k)}={v}"
+                         for k, v in setting.items())
+
+    def lead(self) -> Lead | None:
+        """The chosen trial against the runner-up (the next-lowest finite validation ATE), paired per
+        recording; None with fewer than two finite trials or two validation recordings."""
+        ranked = sorted((t for t in self.trials if math.isfinite(t.ate)), key=lambda t: t.ate)
+        if len(ranked) < 2 or len(ranked[0].per_recording) < 2 or \
+                len(ranked[0].per_recording) != len(ranked[1].per_recording):
+            return None
+        d = np.asarray(ranked[1].per_recording) - np.asarray(ranked[0].per_recording)  # (n_val,)
+        lo, hi = t_interval(float(d.mean()), float(d.std(ddof=1)), len(d))
+        return Lead(mean=float(d.mean()), lo=lo, hi=hi, n=len(d))
 
     def to_dict(self) -> dict[str, Any]:
         return {"setting": self.setting, "space": [t.to_dict() for t in self.space],
@@ -166,7 +195,8 @@ class Tuned:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Tuned:
         return cls(setting=d["setting"], space=tuple(Tunable.from_dict(t) for t in d["space"]),
-                   trials=tuple(Trial(**t) for t in d["trials"]), n_train=d["n_train"], n_val=d["n_val"],
+                   trials=tuple(Trial(**{**t, "per_recording": tuple(t.get("per_recording", ()))})
+                                for t in d["trials"]), n_train=d["n_train"], n_val=d["n_val"],
                    wall_s=d["wall_s"])
 
 
@@ -196,7 +226,7 @@ class TuningProblem:
     settings: tuple[Setting, ...]
 
 
-def _trial_task(context: tuple, i: int) -> tuple[float, str]:
+def _trial_task(context: tuple, i: int) -> tuple[float, str, tuple[float, ...]]:
     """A backend task: train trial i on tuning-train and score it on tuning-validation."""
     problem, windows, root = context
     spec, train = with_setting(problem.spec, problem.train_cfg, problem.settings[i], problem.spec.defense_cls())
@@ -207,11 +237,14 @@ def _trial_task(context: tuple, i: int) -> tuple[float, str]:
                               eps=problem.eps, delta=problem.delta, seed=derive(problem.seed, "tune"),
                               cache=Cache(root), label=f"tuning trial {i}", device=problem.device)
     except TrainingDiverged as exc:
-        return math.inf, exc.where
+        return math.inf, exc.where, ()
     assert trained is not None
-    ate = evaluate_utility(trained.model, windows, problem.tune_val,
-                           train_speed=mean_speed(windows.target[train_idx]))["model"]["ate"]
-    return (float(ate), "") if math.isfinite(ate) else (math.inf, "non-finite validation ATE")
+    utility = evaluate_utility(trained.model, windows, problem.tune_val,
+                               train_speed=mean_speed(windows.target[train_idx]))
+    ate = utility["model"]["ate"]
+    if not math.isfinite(ate):
+        return math.inf, "non-finite validation ATE", ()
+    return float(ate), "", tuple(float(r["ate"]) for r in utility["per_recording"]["model"])
 
 
 def tune(problem: TuningProblem, windows: WindowSet, *, space: tuple[Tunable, ...], cache: Cache,
@@ -225,7 +258,8 @@ def tune(problem: TuningProblem, windows: WindowSet, *, space: tuple[Tunable, ..
         root = str(cache.root) if cache.root is not None else tmp
         scores = backend.map(_trial_task, (problem, windows, root), list(range(len(problem.settings))),
                              workers=workers, desc=f"tuning [{problem.spec.name}]")
-    trials = tuple(Trial(setting=s, ate=a, failed=f) for s, (a, f) in zip(problem.settings, scores, strict=True))
+    trials = tuple(Trial(setting=s, ate=a, failed=f, per_recording=p)
+                   for s, (a, f, p) in zip(problem.settings, scores, strict=True))
     finite = [t for t in trials if math.isfinite(t.ate)]
     best = min(finite, key=lambda t: t.ate).setting if finite else {}  # min keeps the first of equals
     log.info("tuning %s eps=%s: %s", problem.spec.name, problem.eps,

@@ -362,6 +362,17 @@ CATALOGUE: tuple[Column, ...] = (
                   "nothing; empty with `--tune off` (docs/defenses.md section 6)"),
     C(name="tune_val_ate", source=(TUNING, "val_ate"), kind="number",
       description="the chosen setting's ATE on the tuning-validation recordings (public, never the test set)"),
+    C(name="tune_lead", source=(TUNING, "lead"), kind="number", interval=("tune_lead_lo", "tune_lead_hi"),
+      sample_size=("tune_n_val", "tuning-validation recordings"),
+      description="how far the chosen setting's validation ATE is below the runner-up trial's (m), paired per "
+                  "tuning-validation recording with a t 95% interval: an interval holding 0 means the search "
+                  "could not tell its two best settings apart"),
+    C(name="tune_lead_lo", source=(TUNING, "lead_lo"), kind="number",
+      description="lower end of `tune_lead`'s interval"),
+    C(name="tune_lead_hi", source=(TUNING, "lead_hi"), kind="number",
+      description="upper end of `tune_lead`'s interval"),
+    C(name="tune_n_val", source=(TUNING, "n_public_val"), kind="count", spread=False,
+      description="the public recordings that score the trials (tuning-validation)"),
     C(name="tune_trials", source=(TUNING, "trials"), kind="count", spread=False,
       description="the trials the search ran (the same budget for every defense)"),
     C(name="tune_failed", source=(TUNING, "failed_trials"), kind="count", spread=False,

@@ -178,7 +178,7 @@ model, at which epoch and step. A diverged training is a result, not a crash: th
 a `note:` line per such row on stderr, and exits 0.
 
 - If a model of the bank diverges, the bank's other models still finish (and are cached), and the
-  cell names the lowest-numbered diverged model: `shadow 4 (first of 2 of 8 models) at epoch 5, step
+  cell names the lowest-numbered diverged model: `shadow 4 (first of 2 diverged models of 8) at epoch 5, step
   115 (loss nan); audit on the initial weights`. The row then has the claim (`guarantee` ...
   `eps_step_claimed`), the plan (`run` rows in `results.jsonl`) and the step audit, played on the
   target's *initial* weights and its defense's initial state (a DP claim must hold at every weights,

@@ -200,9 +200,10 @@ def to_latex(table: list[dict[str, Cell]]) -> str:
 
 def write_tables(rows: list[Row], out_dir: str | Path) -> str:
     """Write table.csv, table.tex, table.md atomically; returns the Markdown."""
+    from reports.tuning import tuning_block  # it builds on this module's helpers
     out_dir = Path(out_dir)
     table = build_table(rows)
-    md = to_markdown(table) + frontier_block(table)
+    md = to_markdown(table) + frontier_block(table) + tuning_block(rows)
     atomic_write_text(out_dir / "table.csv", to_csv(table))
     atomic_write_text(out_dir / "table.tex", to_latex(table))
     atomic_write_text(out_dir / "table.md", md)

@@ -44,7 +44,7 @@ def test_the_error_keeps_where_it_diverged_across_processes() -> None:
 def test_the_bank_error_is_led_by_the_lowest_numbered_model() -> None:
     failed = [TrainingDiverged("a", "shadow 2", 3, 7, float("inf")), TrainingDiverged("b", "shadow 5", 1, 2)]
     exc = bank_diverged(failed, 8)
-    assert exc.where == "shadow 2 (first of 2 of 8 models) at epoch 3, step 7 (loss inf)"
+    assert exc.where == "shadow 2 (first of 2 diverged models of 8) at epoch 3, step 7 (loss inf)"
     assert str(exc).startswith("2 of 8 models diverged: a; b")
     assert bank_diverged(failed[1:], 8).where == "shadow 5 at epoch 1, step 2 (loss nan)"
 
@@ -57,14 +57,14 @@ def test_a_diverged_bank_is_a_row_with_its_claim_and_step_audit(tmp_path: Path, 
     assert code == 0, err
     (row,) = table(out)
     # both models release NaN at their second step, so the loss is NaN at the third; the target (model 0) leads
-    assert row["diverged"] == ("target (first of 2 of 2 models) at epoch 1, step 3 (loss nan); "
+    assert row["diverged"] == ("target (first of 2 diverged models of 2) at epoch 1, step 3 (loss nan); "
                                "audit on the initial weights")
     assert "note: diverging-dpsgd eps=1 (seed 0): training diverged: target (first of 2" in err
     assert row["guarantee"] == "(eps,delta)-DP" and 0.9 < float(row["eps_claimed"]) <= 1.0
     assert row["eps_lb_step"] != "" and row["verdict_step"] in ("not refuted", "inconclusive")
     for col in ("ate", "mia_auc", "eps_lb_onerun"):  # nothing trained to measure
         assert row[col] == "", col
-    assert "target (first of 2 of 2 models) at epoch 1, step 3" in (out / "table.md").read_text()
+    assert "target (first of 2 diverged models of 2) at epoch 1, step 3" in (out / "table.md").read_text()
     assert not list((tmp_path / "cache" / "model").glob("*.pt"))  # a diverged model is never cached
     # the row is the job's result: a re-run takes it from the cache, unchanged
     code, _ = smoke(tmp_path, "--plugin", str(PLUGIN), "--defense", "diverging-dpsgd", "--eps", "1",

@@ -1,0 +1,62 @@
+"""table.md's tuning section: every trial of every job's public-data search (pipeline/tune.py), with
+the chosen setting's lead over the runner-up and its interval, so a reader sees how sure each choice is.
+
+It reads the `tuning.trial` rows of results.jsonl (core/schema.py); a run without tuning gets no section.
+"""
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+
+from core.results import Row
+from core.schema import TUNING, TUNING_TRIAL
+from reports.table import markdown_table, number, row_label
+
+HEAD = ("job", "seed", "chosen", "lead over the runner-up, m [95 %]", "n", "trials: validation ATE, m (lowest first)")
+
+
+def _trials(metrics: dict[str, object]) -> list[tuple[str, float, str]]:
+    """(setting, validation ATE, where it diverged) of each trial, in trial order."""
+    out = []
+    i = 0
+    while f"{i}.setting" in metrics:
+        ate = metrics.get(f"{i}.val_ate")
+        value = float(ate) if isinstance(ate, int | float) or ate == "inf" else math.nan
+        out.append((str(metrics[f"{i}.setting"]), value, str(metrics.get(f"{i}.failed") or "")))
+        i += 1
+    return out
+
+
+def _trial_text(setting: str, ate: float, failed: str) -> str:
+    if failed or not math.isfinite(ate):
+        return f"{setting}: diverged"
+    return f"{setting}: {ate:.2f}"
+
+
+def tuning_block(rows: list[Row]) -> str:
+    """The section, or "" when no row holds a search trial."""
+    trial: dict[tuple, dict[str, object]] = defaultdict(dict)
+    summary: dict[tuple, dict[str, object]] = defaultdict(dict)
+    for r in rows:
+        key = (r.defense, r.eps_target, r.seed)
+        if r.component == TUNING_TRIAL:
+            trial[key][r.metric] = r.value
+        elif r.component == TUNING:
+            summary[key][r.metric] = r.value
+    body = []
+    for key in trial:
+        s = summary.get(key, {})
+        trials = sorted(_trials(trial[key]), key=lambda t: (not math.isfinite(t[1]), t[1]))
+        lead = s.get("lead")
+        lead_text = "--" if not isinstance(lead, float) else \
+            f"{number(lead)} [{number(s.get('lead_lo'))}, {number(s.get('lead_hi'))}]"
+        n = s.get("n_public_val")
+        body.append([row_label(key[0], key[1]), str(key[2]), str(s.get("tuned", "--")), lead_text,
+                     f"{n:.0f}" if isinstance(n, float) else "--",
+                     "; ".join(_trial_text(*t) for t in trials)])
+    if not body:
+        return ""
+    return ("\nPublic-data tuning (docs/defenses.md section 6): every trial's ATE on the n tuning-validation "
+            "recordings. The lead is the runner-up's ATE minus the chosen one's, paired per recording; an "
+            "interval that holds 0 means the search could not tell its two best settings apart.\n\n"
+            + markdown_table(HEAD, body))
