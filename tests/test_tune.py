@@ -167,6 +167,9 @@ def test_a_tuned_run_reports_its_choice_and_trains_with_it(tmp_path: Path) -> No
     rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
     tuned = next(r["value"] for r in rows if r["component"] == "tuning" and r["metric"] == "tuned")
     assert row["tuned"] == tuned and tuned in ("lr=0.01, C=0.5", "lr=0.01, C=64") and float(row["tune_trials"]) == 2
+    trials = {r["value"] for r in rows if r["component"] == "tuning.trial" and r["metric"].endswith(".setting")}
+    assert trials == {"lr=0.01, C=0.5", "lr=0.01, C=64"}
+    assert f"| dpsgd eps=1 | 0 | {tuned} |" in (out / "table.md").read_text()
     c = tuned.rsplit("C=", 1)[1]
     code, plain = smoke(tmp_path / "plain", *light, "--tune", "off",
                         "--set", f"defense_settings.dpsgd.max_grad_norm={c}", "--set", "train.lr=0.01")
@@ -174,3 +177,50 @@ def test_a_tuned_run_reports_its_choice_and_trains_with_it(tmp_path: Path) -> No
     same = table(plain)[0]
     for col in ("ate", "ate_sd", "mia_auc", "clip_ratio", "eps_lb_step"):
         assert row[col] == same[col], col
+
+
+def _tuned(*trials: tuple[float, tuple[float, ...], str]) -> tune_mod.Tuned:
+    """A search over train.lr = 1, 2, ... with the given (ATE, per-recording ATEs, failed) trials."""
+    space = (Tunable(key="train.lr", values=tuple(float(i + 1) for i in range(len(trials)))),)
+    best = min(range(len(trials)), key=lambda i: trials[i][0])
+    return tune_mod.Tuned(setting={"train.lr": float(best + 1)}, space=space, n_train=5, n_val=3, wall_s=1.0,
+                          trials=tuple(tune_mod.Trial(setting={"train.lr": float(i + 1)}, ate=a, per_recording=p,
+                                                      failed=f) for i, (a, p, f) in enumerate(trials)))
+
+
+def test_the_lead_is_the_runner_ups_paired_gap_with_a_t_interval() -> None:
+    import statistics
+
+    from scipy import stats
+    best, runner, worst = (1.0, 2.0, 4.5), (2.5, 2.0, 6.0), (9.0, 9.0, 9.0)
+    tuned = _tuned((float(np.mean(worst)), worst, ""), (math.inf, (), "trial 1 at epoch 1"),
+                   (float(np.mean(best)), best, ""), (float(np.mean(runner)), runner, ""))
+    lead = tuned.lead()
+    gaps = [r - b for r, b in zip(runner, best, strict=True)]  # the slow way: per recording, by hand
+    half = stats.t.ppf(0.975, len(gaps) - 1) * statistics.stdev(gaps) / math.sqrt(len(gaps))
+    assert lead is not None and lead.n == 3
+    assert lead.mean == pytest.approx(statistics.mean(gaps))
+    assert (lead.lo, lead.hi) == pytest.approx((statistics.mean(gaps) - half, statistics.mean(gaps) + half))
+    assert lead.lo < 0 < lead.hi  # three recordings cannot tell these two apart
+    assert _tuned((1.0, (1.0, 1.0), ""), (math.inf, (), "x")).lead() is None  # one finite trial: no runner-up
+    assert _tuned((1.0, (1.0,), ""), (2.0, (2.0,), "")).lead() is None  # one recording: no interval
+    again = tune_mod.Tuned.from_dict(tuned.to_dict())
+    assert again == tuned and again.lead() == lead
+
+
+def test_every_trial_is_a_row_and_table_md_lists_them_lowest_first() -> None:
+    from core.results import Row
+    from pipeline.job import tuning_measures
+    from reports.tuning import tuning_block
+    tuned = _tuned((3.0, (3.0, 3.0, 3.0), ""), (math.inf, (), "tuning trial 1 at epoch 2"), (1.5, (1.0, 2.0, 1.5), ""))
+    rows: list[Row] = [m.row(defense="dpsgd", eps_target=1.0, seed=0) for m in tuning_measures(tuned)]
+    trial = {r.metric: r.value for r in rows if r.component == "tuning.trial"}
+    assert trial == {"0.setting": "lr=1", "0.val_ate": 3.0, "1.setting": "lr=2", "1.val_ate": math.inf,
+                     "1.failed": "tuning trial 1 at epoch 2", "2.setting": "lr=3", "2.val_ate": 1.5}
+    back = [Row(**r.to_dict()) for r in rows]  # through results.jsonl, where inf is written as "inf"
+    block = tuning_block(back)
+    line = next(x for x in block.splitlines() if x.startswith("| dpsgd eps=1 "))
+    assert line.endswith("| lr=3: 1.50; lr=1: 3.00; lr=2: diverged |")
+    lead = tuned.lead()
+    assert lead is not None and f"{lead.mean:.2f} [{lead.lo:.2f}, {lead.hi:.2f}] | 3 |" in line
+    assert tuning_block([r for r in back if r.component != "tuning.trial"]) == ""  # no search, no section
