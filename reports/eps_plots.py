@@ -132,10 +132,12 @@ def _mark_diverged(ax: plt.Axes, rows: list[Row], source: tuple[str, str]) -> li
     return [e for _, e in lost]
 
 
-def _x_at_top(ax: plt.Axes, x: float, name: str, *, label: str | None) -> None:
-    """An x near the top of `ax` at `x`, named: a value that cannot be drawn because training diverged."""
-    ax.plot([x], [0.96], marker="x", color="k", ms=8, ls="none", transform=ax.get_xaxis_transform(), label=label)
-    ax.annotate(name, (x, 0.96), xycoords=ax.get_xaxis_transform(), xytext=(4, -3), textcoords="offset points",
+def _x_at_top(ax: plt.Axes, x: float, name: str, *, label: str | None, row: int = 0) -> None:
+    """An x near the top of `ax` at `x`, named: a value that cannot be drawn because training diverged.
+    Marks of a later `row` sit lower, so that two marks at nearly the same x keep their names apart."""
+    y = 0.96 - 0.06 * row  # in axes fraction
+    ax.plot([x], [y], marker="x", color="k", ms=8, ls="none", transform=ax.get_xaxis_transform(), label=label)
+    ax.annotate(name, (x, y), xycoords=ax.get_xaxis_transform(), xytext=(5, -3), textcoords="offset points",
                 fontsize=7)
 
 
@@ -236,10 +238,15 @@ def frontier_plot(table: list[dict[str, Cell]], path: Path) -> bool:
             if claim is not None:
                 right.plot([claim, lb], [y, y], color=colour, lw=0.8)
                 right.plot([claim], [y], marker="o", mfc="none", color=colour, ls="none")
+    named = {left: False, right: False}  # the legend (on one panel) names the mark once
     for i, r in enumerate(lost):  # no ATE to draw: an x at the top, at its claim and at its audited eps
-        for ax, x in ((left, num(r.get("eps_claimed")) or float(r["eps_target"])), (right, num(r.get("eps_lb_step")))):
+        audited = num(r.get("eps_lb_step"))
+        # audited eps of several rows can nearly coincide: on the right one line each, with its claim
+        for ax, x, name, at in ((left, num(r.get("eps_claimed")) or float(r["eps_target"]), str(r["defense"]), 0),
+                                (right, audited, f"{r['defense']} (claimed {float(r['eps_target']):g})", i)):
             if x is not None:
-                _x_at_top(ax, x, str(r["defense"]), label="training diverged (no ATE)" if i == 0 else None)
+                _x_at_top(ax, x, name, label=None if named[ax] else "training diverged (no ATE)", row=at)
+                named[ax] = True
     ceilings = sorted({c for c in (num(r.get("eps_lb_step_max")) for r in table) if c is not None})
     for j, c in enumerate(ceilings):
         right.axvline(c, color="grey", ls=":", lw=0.8, label="the step audit's ceiling" if j == 0 else None)

@@ -72,6 +72,13 @@ def test_a_diverged_row_is_marked_at_the_top_of_both_panels(tmp_path: Path) -> N
 
     assert all(b > k + 20 for b, k in zip(ink_at_top(both), ink_at_top(kept), strict=True))
 
+    # two rows that diverged at the same audited eps: the second mark and name sit below the first,
+    # where a mark drawn over the first would add no ink
+    twin = row("g", 1.0, None, None, diverged="target at epoch 3", eps_lb_step=8.0)
+    frontier_plot(table + [lost, twin], tmp_path / "twins.png")
+    twins = np.asarray(Image.open(tmp_path / "twins.png").convert("L"), dtype=float)
+    assert ink_at_top(twins)[1] > ink_at_top(both)[1] + 20
+
 
 def test_the_headline_row_names_the_tuned_setting() -> None:
     from reports.headline import headline_cells
