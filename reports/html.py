@@ -29,6 +29,8 @@ from reports.headline import HEADLINE_HEAD, headline_cells
 from reports.notes import job_caveats, read_provenance
 from reports.summary import FIELDS, cells
 from reports.table import PAPER_COLS, Cell, build_table, file_stem, paper_rows, row_label, trained_nothing
+from reports.tuning import HEAD as TUNING_HEAD
+from reports.tuning import INTRO, tuning_rows
 
 # the plots in the order a reader wants them; `per_row` kinds are expected for a row whose family ran
 KINDS = (("roc", "membership inference: ROC curves", "mia_auc"),
@@ -189,6 +191,9 @@ def render_report(rows: list[Row], arrays: dict[tuple[str, float | None], dict[s
              exposure_html(arrays) if has_scores else
              '<p class="missing">no per-recording scores in this folder: arrays.pt is missing, was written before '
              "scores were kept, or no MIA ran.</p>"]
+    tuning = tuning_rows(rows)
+    if tuning:
+        body += ["<h2>Public-data tuning</h2>", f"<p>{_e(INTRO)}</p>", _table(TUNING_HEAD, tuning, ident="tuning")]
     body += ["<h2>Figures</h2>", figures or '<p class="missing">no figures in this folder.</p>']
     body += ["<h2>Caveats the run recorded</h2>",
              "<ul>" + "".join(f"<li>{_e(c.removeprefix('- '))}</li>" for c in caveats) + "</ul>" if caveats

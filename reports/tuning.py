@@ -33,8 +33,8 @@ def _trial_text(setting: str, ate: float, failed: str) -> str:
     return f"{setting}: {ate:.2f}"
 
 
-def tuning_block(rows: list[Row]) -> str:
-    """The section, or "" when no row holds a search trial."""
+def tuning_rows(rows: list[Row]) -> list[list[str]]:
+    """One line of cells (`HEAD`) per job that ran a search, in first-seen order; [] when none did."""
     trial: dict[tuple, dict[str, object]] = defaultdict(dict)
     summary: dict[tuple, dict[str, object]] = defaultdict(dict)
     for r in rows:
@@ -54,9 +54,15 @@ def tuning_block(rows: list[Row]) -> str:
         body.append([row_label(key[0], key[1]), str(key[2]), str(s.get("tuned", "--")), lead_text,
                      f"{n:.0f}" if isinstance(n, float) else "--",
                      "; ".join(_trial_text(*t) for t in trials)])
-    if not body:
-        return ""
-    return ("\nPublic-data tuning (docs/defenses.md section 6): every trial's ATE on the n tuning-validation "
-            "recordings. The lead is the runner-up's ATE minus the chosen one's, paired per recording; an "
-            "interval that holds 0 means the search could not tell its two best settings apart.\n\n"
-            + markdown_table(HEAD, body))
+    return body
+
+
+INTRO = ("Public-data tuning (docs/defenses.md section 6): every trial's ATE on the n tuning-validation "
+         "recordings. The lead is the runner-up's ATE minus the chosen one's, paired per recording; an "
+         "interval that holds 0 means the search could not tell its two best settings apart.")
+
+
+def tuning_block(rows: list[Row]) -> str:
+    """table.md's section, or "" when no row holds a search trial."""
+    body = tuning_rows(rows)
+    return f"\n{INTRO}\n\n" + markdown_table(HEAD, body) if body else ""

@@ -224,3 +224,7 @@ def test_every_trial_is_a_row_and_table_md_lists_them_lowest_first() -> None:
     lead = tuned.lead()
     assert lead is not None and f"{lead.mean:.2f} [{lead.lo:.2f}, {lead.hi:.2f}] | 3 |" in line
     assert tuning_block([r for r in back if r.component != "tuning.trial"]) == ""  # no search, no section
+    from reports.html import render_report
+    page = render_report(back, {}, Path("no-such-folder"))
+    section = page.split('<table id="tuning">')[1].split("</table>")[0]
+    assert "<td>lr=3: 1.50; lr=1: 3.00; lr=2: diverged</td>" in section and "<td>lr=3</td>" in section
