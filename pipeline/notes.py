@@ -26,6 +26,7 @@ from reports.glossary import glossary_markdown
 from reports.headline import block_specs, replace_blocks, rows_block
 from reports.notes import KeptFolder, folder_notes, index_markdown, read_provenance
 from reports.table import build_table
+from reports.tuning import tuning_doc_block
 from reports.zoo import zoo_block
 
 RESULTS = "results"
@@ -112,13 +113,16 @@ def render_block(spec: str, folders: list[KeptFolder]) -> str:
     (the planted bugs beside their twins, reports/zoo.py), `audits FOLDER` (every claim, bound,
     ceiling, power and verdict of the audits, reports/audit_block.py), `frontier FOLDER [ref=NAME]`
     (ATE with its interval against the claimed and audited eps, and NAME's ATE against each other
-    defense's, reports/frontier_block.py) or `cost FOLDER` (each job's phase times, folder by folder,
-    reports/cost.py: the same job may be in several folders there)."""
+    defense's, reports/frontier_block.py), `cost FOLDER` (each job's phase times, folder by folder,
+    reports/cost.py: the same job may be in several folders there) or `tuning FOLDER` (every trial of
+    every job's public-data search, reports/tuning.py)."""
     parts = spec.split()
-    kinds = {"headline": (2, 3), "grid": (2, 3), "zoo": (2,), "audits": (2,), "frontier": (2, 3), "cost": (2,)}
+    kinds = {"headline": (2, 3), "grid": (2, 3), "zoo": (2,), "audits": (2,), "frontier": (2, 3), "cost": (2,),
+             "tuning": (2,)}
     if not parts or parts[0] not in kinds or len(parts) not in kinds[parts[0]]:
         raise InputError(f"generated block {spec!r}: expected 'headline FOLDER [eps=E]', 'grid FOLDER', "
-                         "'zoo FOLDER', 'audits FOLDER', 'frontier FOLDER [ref=NAME]' or 'cost FOLDER'")
+                         "'zoo FOLDER', 'audits FOLDER', 'frontier FOLDER [ref=NAME]', 'cost FOLDER' or "
+                         "'tuning FOLDER'")
     source = parts[1].rstrip("/")
     chosen = [f for f in folders if f.path == source or f.path.startswith(source + "/")]
     if not chosen:
@@ -141,6 +145,8 @@ def render_block(spec: str, folders: list[KeptFolder]) -> str:
         return zoo_block(build_table(_order(rows)), source, stale=bool(stale))
     if parts[0] == "audits":
         return audit_block(build_table(_order(rows)), source, stale=bool(stale))
+    if parts[0] == "tuning":
+        return tuning_doc_block(_order(rows), source, stale=bool(stale))
     return rows_block(build_table(_order(rows)), source, n_folders=len(chosen), stale=stale)
 
 

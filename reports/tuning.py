@@ -10,7 +10,7 @@ from collections import defaultdict
 
 from core.results import Row
 from core.schema import TUNING, TUNING_TRIAL
-from reports.table import markdown_table, number, row_label
+from reports.table import STALE_NOTE, markdown_table, number, row_label
 
 HEAD = ("job", "seed", "chosen", "lead over the runner-up, m [95 %]", "n", "trials: validation ATE, m (lowest first)")
 
@@ -66,3 +66,13 @@ def tuning_block(rows: list[Row]) -> str:
     """table.md's section, or "" when no row holds a search trial."""
     body = tuning_rows(rows)
     return f"\n{INTRO}\n\n" + markdown_table(HEAD, body) if body else ""
+
+
+def tuning_doc_block(rows: list[Row], source: str, *, stale: bool) -> str:
+    """The generated block `tuning FOLDER` of the docs: the section above for the kept folders under `source`."""
+    body = tuning_rows(rows)
+    lines = [f"From the kept folders under `{source}` (how each was made: its NOTES.md). {INTRO}", ""]
+    lines += [markdown_table(HEAD, body).rstrip("\n")] if body else ["No job of these folders ran a search."]
+    if stale:
+        lines += ["", STALE_NOTE]
+    return "\n".join(lines) + "\n"

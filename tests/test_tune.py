@@ -228,3 +228,21 @@ def test_every_trial_is_a_row_and_table_md_lists_them_lowest_first() -> None:
     page = render_report(back, {}, Path("no-such-folder"))
     section = page.split('<table id="tuning">')[1].split("</table>")[0]
     assert "<td>lr=3: 1.50; lr=1: 3.00; lr=2: diverged</td>" in section and "<td>lr=3</td>" in section
+
+
+def test_the_tuning_block_of_the_docs_lists_a_folders_trials_and_says_when_it_is_stale() -> None:
+    from pipeline.job import tuning_measures
+    from pipeline.notes import render_block
+    from reports.notes import KeptFolder
+    tuned = _tuned((3.0, (3.0, 3.5, 2.5), ""), (2.0, (1.0, 2.5, 2.5), ""))
+    rows = tuple(m.row(defense="dpsgd", eps_target=2.0, seed=1) for m in tuning_measures(tuned))
+
+    def folder(differs: tuple[str, ...]) -> KeptFolder:
+        return KeptFolder(path="results/tuning/x", config={"profile": "default"}, provenance=None, rows=rows,
+                          differs=differs)
+
+    block = render_block("tuning results/tuning", [folder(())])
+    assert "| dpsgd eps=2 | 1 | lr=2 | 1.00 [" in block and "| 3 | lr=2: 2.00; lr=1: 3.00 |" in block
+    assert "re-run it" not in block and "re-run it" in render_block("tuning results/tuning", [folder(("tune.mode",))])
+    empty = KeptFolder(path="results/tuning/y", config={}, provenance=None, rows=(), differs=())
+    assert "No job of these folders ran a search." in render_block("tuning results/tuning", [empty])
