@@ -162,8 +162,10 @@ def test_the_index_lists_a_folder_of_older_settings_as_such(tmp_path: Path) -> N
     line = next(x for x in index.splitlines() if "`default-eps1/none`" in x)
     assert "not comparable (its command was not recorded)" in line
     readme = texts[repo / "README.md"]
-    marked = {x.split("|")[1].strip() for x in readme.splitlines() if x.startswith("| `") and "†" in x}
-    assert marked == {f"`{d}` †" for d in {"none", "gani"} | stale}
+    # the first cell: the defense, its tuned setting where it has one, then the mark
+    first = [x.split("|")[1].strip() for x in readme.splitlines() if x.startswith("| `")]
+    marked = {c.split("`")[1] for c in first if c.endswith(" †")}
+    assert marked == {"none", "gani"} | stale
 
 
 def test_a_merge_records_its_sources_and_may_not_overwrite_one(tmp_path: Path) -> None:
