@@ -173,7 +173,7 @@ class Tuned:
     def setting_label(self, setting: Setting) -> str:
         """One setting in the space's short names: "lr=0.01, C=4"."""
         short = {t.key: t.short for t in self.space}
-        return ", ".join(f"{short.get(k, k)}={v:g}" if isinstance(v, float) else f"{short.get(k, k)}={v}"
+        return ", ".join(f"{short[k]}={v:g}" if isinstance(v, float) else f"{short[k]}={v}"
                          for k, v in setting.items())
 
     def lead(self) -> Lead | None:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 
-from reports.table import STALE_NOTE, Cell, markdown_table, number
+from reports.markdown import STALE_NOTE, Cell, markdown_table, number
 
 HEAD = ("defense", "eps", "claim RDP / PLD (tested)", "one-run eps_lb (ceiling)", "f-DP reading (ceiling)",
         "one-run power, verdict", "step eps_lb (ceiling) / claim", "step power, verdict", "closed form p")

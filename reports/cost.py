@@ -12,8 +12,8 @@ from __future__ import annotations
 
 from core.results import Row
 from core.schema import JOB_FROM_CACHE, RUN, WALL_S, phase_metric
+from reports.markdown import markdown_table, number
 from reports.notes import KeptFolder
-from reports.table import markdown_table, number
 
 PHASES = ("bank", "target_training", "utility", "mia", "gia", "tra", "audit")  # the order of a job
 HEAD = ("folder", "commit", "profile", "job", "bank, s", "of it the target, s", "utility, s", "MIA, s", "GIA, s",

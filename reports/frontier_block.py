@@ -9,7 +9,7 @@ Drawn from the kept folder's own rows only, like every generated block.
 from __future__ import annotations
 
 from reports.frontier import difference, draws, frontier_sentences, mean_interval, num, refuted_by
-from reports.table import STALE_NOTE, Cell, markdown_table, number
+from reports.markdown import STALE_NOTE, Cell, markdown_table, number
 
 HEAD = ("eps", "defense", "tuned", "its search", "bank ATE, m [95 %]", "n", "per-step claim",
         "step audit's bound (ceiling)", "step audit", "one-run audit")

@@ -9,7 +9,8 @@ import re
 from collections.abc import Callable
 
 from reports.columns import views
-from reports.table import markdown_table, number, trained_nothing
+from reports.markdown import markdown_table, number
+from reports.table import trained_nothing
 
 Cell = float | str | None
 BEGIN = re.compile(r"<!-- begin generated: (?P<spec>[^>]*?) -->\n")

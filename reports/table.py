@@ -18,14 +18,9 @@ from core.results import Row
 from core.schema import DIVERGED
 from reports.columns import views
 from reports.frontier import frontier_sentences
+from reports.markdown import Cell, markdown_table, row_label
 from reports.paper import PAPER_EPS, PAPER_LABELS, PAPER_ROWS
-
-Cell = float | str | None
-
-
-def row_label(defense: str, eps: float | None) -> str:
-    """How a (defense, eps_target) row is named in plots and messages: 'gani eps=1', 'none'."""
-    return defense if eps is None else f"{defense} eps={eps:g}"
+from reports.tuning import tuning_block
 
 
 def file_stem(defense: str, eps: float | None) -> str:
@@ -138,22 +133,6 @@ def seed_pooled(row: dict[str, Cell], col: str) -> str:
     return col + "_seeds" if isinstance(row.get(col + "_seeds"), float) else col
 
 
-# a generated block's closing line when a folder it reads is stale (pipeline/notes.py decides which)
-STALE_NOTE = ("The folder's settings differ from what its command gives today, or cannot be compared with it "
-              "(results/README.md says which and why): re-run it to measure today's code.")
-
-
-def number(v: Cell, digits: int = 2) -> str:
-    """A finite number at fixed digits, else "--" (the generated blocks' cells)."""
-    return f"{v:.{digits}f}" if isinstance(v, int | float) and math.isfinite(float(v)) else "--"
-
-
-def markdown_table(head: list[str] | tuple[str, ...], body: list[list[str]]) -> str:
-    """A Markdown table: the header, the rule, one line per row of cells."""
-    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
-    return "\n".join(lines + ["| " + " | ".join(cells) + " |" for cells in body]) + "\n"
-
-
 def paper_rows(table: list[dict[str, Cell]]) -> list[list[str]]:
     """The paper's published rows for the defenses of `table` (at the paper's eps), once each, as
     cells of `PAPER_COLS` in summary order."""
@@ -200,7 +179,6 @@ def to_latex(table: list[dict[str, Cell]]) -> str:
 
 def write_tables(rows: list[Row], out_dir: str | Path) -> str:
     """Write table.csv, table.tex, table.md atomically; returns the Markdown."""
-    from reports.tuning import tuning_block  # it builds on this module's helpers
     out_dir = Path(out_dir)
     table = build_table(rows)
     md = to_markdown(table) + frontier_block(table) + tuning_block(rows)

@@ -9,8 +9,8 @@ import math
 from collections import defaultdict
 
 from core.results import Row
-from core.schema import TUNING, TUNING_TRIAL
-from reports.table import STALE_NOTE, markdown_table, number, row_label
+from core.schema import TUNING, TUNING_TRIAL, trial_metric
+from reports.markdown import STALE_NOTE, markdown_table, number, row_label
 
 HEAD = ("job", "seed", "chosen", "lead over the runner-up, m [95 %]", "n", "trials: validation ATE, m (lowest first)")
 
@@ -19,10 +19,10 @@ def _trials(metrics: dict[str, object]) -> list[tuple[str, float, str]]:
     """(setting, validation ATE, where it diverged) of each trial, in trial order."""
     out = []
     i = 0
-    while f"{i}.setting" in metrics:
-        ate = metrics.get(f"{i}.val_ate")
+    while trial_metric(i, "setting") in metrics:
+        ate = metrics.get(trial_metric(i, "val_ate"))
         value = float(ate) if isinstance(ate, int | float) or ate == "inf" else math.nan
-        out.append((str(metrics[f"{i}.setting"]), value, str(metrics.get(f"{i}.failed") or "")))
+        out.append((str(metrics[trial_metric(i, "setting")]), value, str(metrics.get(trial_metric(i, "failed")) or "")))
         i += 1
     return out
 

@@ -10,7 +10,7 @@ Numbers come from the kept run folder only.
 from __future__ import annotations
 
 from reports.check import plan_failures
-from reports.table import STALE_NOTE, Cell, markdown_table, number
+from reports.markdown import STALE_NOTE, Cell, markdown_table, number
 
 TWIN = "-twin"
 HEAD = ("bug", "row", "step eps_lb (ceiling) / claim", "step verdict", "one-run verdict",
