@@ -6,7 +6,9 @@ the binomial", Biometrika 26(4): the bounds are quantiles of Beta distributions.
 reported rates, one-sided for the audits' error rates (docs/audits.md section 2). Welch (1947),
 "The generalization of 'Student's' problem when several different population variances are
 involved", Biometrika 34: the difference of two means with unequal variances, its degrees of
-freedom by the Welch-Satterthwaite formula. They live in `core` because `reports` may not import
+freedom by the Welch-Satterthwaite formula. Fieller (1954), "Some problems in interval estimation",
+JRSS B 16(2): the interval of a ratio of two means as the set of ratios that a t test does not
+reject, here for paired samples. They live in `core` because `reports` may not import
 `attacks` (tests/test_layering.py).
 """
 from __future__ import annotations
@@ -63,3 +65,22 @@ def welch_interval(a: tuple[float, float, int], b: tuple[float, float, int],
     dof = (va + vb) ** 2 / (va * va / (na - 1) + vb * vb / (nb - 1))  # Welch-Satterthwaite
     half = float(stats.t.ppf(0.5 + level / 2, dof)) * float(np.sqrt(va + vb))
     return d, d - half, d + half
+
+
+def fieller_paired(a: np.ndarray, b: np.ndarray, level: float = 0.95) -> tuple[float, float, float]:
+    """(mean(a) / mean(b), lo, hi) for paired samples a, b (n >= 2): Fieller's interval, the ratios r
+    whose paired difference a - r b has a mean that Student's t test at `level` does not reject.
+    lo and hi are nan when that set is unbounded (mean(b) is not told apart from 0)."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    n = len(a)
+    t2 = float(stats.t.ppf(0.5 + level / 2, n - 1)) ** 2 / n
+    cov = np.cov(a, b, ddof=1)  # (2, 2): var a, cov ab, var b
+    ma, mb = float(a.mean()), float(b.mean())
+    # (ma - r mb)^2 <= t2 (s_aa - 2 r s_ab + r^2 s_bb), a quadratic  qa r^2 - 2 qb r + qc <= 0
+    qa, qb, qc = mb * mb - t2 * cov[1, 1], ma * mb - t2 * cov[0, 1], ma * ma - t2 * cov[0, 0]
+    ratio = ma / mb if mb != 0 else float("nan")
+    disc = qb * qb - qa * qc
+    if qa <= 0 or disc < 0:
+        return ratio, float("nan"), float("nan")
+    root = float(np.sqrt(disc))
+    return ratio, (qb - root) / qa, (qb + root) / qa

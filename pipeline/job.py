@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 from typing import Any
 
@@ -27,7 +28,17 @@ from core.seeds import np_rng
 from defenses import Defense
 from pipeline.config import ATTACK_FAMILIES, AuditConfig, job_key
 from pipeline.families import FAMILIES
-from pipeline.tune import Tuned, TuningProblem, draw_trials, public_split, search_space, tune, tuning_seed, with_setting
+from pipeline.tune import (
+    Tuned,
+    TuningProblem,
+    declared_defaults,
+    draw_trials,
+    public_split,
+    search_space,
+    tune,
+    tuning_seed,
+    with_setting,
+)
 from targets.data.sources import mean_speed
 from targets.data.splits import Splits, make_splits
 from targets.data.windows import WindowSet
@@ -65,7 +76,9 @@ def run_job(cfg: AuditConfig, name: str, eps: float | None, seed: int, windows: 
     else:
         rows, arrays = run_defense(job_cfg, name, eps, seed, windows, cache=cache, backend=backend)
         cache.save_state("job", key, {"rows": [r.to_dict() for r in rows], "arrays": pack(arrays)})
-    extra = [Measure(*schema.JOB_FROM_CACHE, float(done is not None)), *tuning_measures(tuned)]
+    defaults = {} if tuned is None else declared_defaults(tuned.space, cfg.defense_spec(name), cfg.train,
+                                                          cfg.run.catalog.defense_cls(name))
+    extra = [Measure(*schema.JOB_FROM_CACHE, float(done is not None)), *tuning_measures(tuned, defaults)]
     return rows + [m.row(defense=name, eps_target=eps, seed=seed) for m in extra], arrays
 
 
@@ -99,10 +112,18 @@ def tuned_config(cfg: AuditConfig, name: str, tuned: Tuned | None) -> AuditConfi
     return dataclasses.replace(cfg, train=train, defense_settings={**cfg.defense_settings, name: spec.settings})
 
 
-def tuning_measures(tuned: Tuned | None) -> list[Measure]:
-    """The search's outcome in the row: the chosen setting's text, its validation ATE, the trials."""
+def tuning_measures(tuned: Tuned | None, defaults: dict | None = None) -> list[Measure]:
+    """The search's outcome in the row: the chosen setting's text, its validation ATE, the trials, and
+    its gain over the declared `defaults` (`--tune off`'s values) when one trial ran them."""
     if tuned is None:
         return []
+    gain = tuned.gain(defaults) if defaults else None
+    gain_rows = [] if gain is None else [
+        Measure(schema.TUNING, "gain", gain.mean, "m"), Measure(schema.TUNING, "gain_lo", gain.lo, "m"),
+        Measure(schema.TUNING, "gain_hi", gain.hi, "m"), Measure(schema.TUNING, "ratio", gain.ratio),
+        *([Measure(schema.TUNING, "ratio_lo", gain.ratio_lo), Measure(schema.TUNING, "ratio_hi", gain.ratio_hi)]
+          if math.isfinite(gain.ratio_lo) else [])]  # unbounded: no ends
+    default_rows = [Measure(schema.TUNING, "defaults", tuned.setting_label(defaults))] if defaults else []
     finite = [t.ate for t in tuned.trials if np.isfinite(t.ate)]
     lead = tuned.lead()
     lead_rows = [] if lead is None else [Measure(schema.TUNING, "lead", lead.mean, "m"),
@@ -114,7 +135,7 @@ def tuning_measures(tuned: Tuned | None) -> list[Measure]:
                        Measure(schema.TUNING_TRIAL, schema.trial_metric(i, "val_ate"), t.ate, "m")]
         if t.failed:
             trial_rows.append(Measure(schema.TUNING_TRIAL, schema.trial_metric(i, "failed"), t.failed))
-    return [*lead_rows, *trial_rows, Measure(*schema.TUNED, tuned.label()),
+    return [*lead_rows, *gain_rows, *default_rows, *trial_rows, Measure(*schema.TUNED, tuned.label()),
             Measure(schema.TUNING, "trials", float(len(tuned.trials))),
             Measure(schema.TUNING, "failed_trials", float(sum(1 for t in tuned.trials if t.failed))),
             Measure(schema.TUNING, "val_ate", float(min(finite)) if finite else float("nan"), "m"),

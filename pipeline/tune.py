@@ -37,7 +37,7 @@ from core.backends import LOCAL, Backend
 from core.cache import Cache
 from core.config import Config, require
 from core.errors import ConfigError, InputError, TrainingDiverged
-from core.intervals import t_interval
+from core.intervals import fieller_paired, t_interval
 from core.seeds import derive, np_rng
 from defenses import DefenseSpec
 from defenses.base import Defense
@@ -148,6 +148,22 @@ class Lead:
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
+class Gain:
+    """What the chosen setting gained over the declared defaults on the search's own recordings, when
+    the defaults were one of its trials: the defaults' validation ATE minus the chosen one's (m, paired
+    per tuning-validation recording, t 95 % interval) and the ratio of the chosen mean ATE to the
+    defaults' (Fieller's paired 95 % interval; nan ends when unbounded)."""
+
+    mean: float
+    lo: float
+    hi: float
+    ratio: float
+    ratio_lo: float
+    ratio_hi: float
+    n: int
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
 class Tuned:
     """The search's outcome: the chosen setting ({} when the defense declares nothing: untuned)."""
 
@@ -187,6 +203,20 @@ class Tuned:
         lo, hi = t_interval(float(d.mean()), float(d.std(ddof=1)), len(d))
         return Lead(mean=float(d.mean()), lo=lo, hi=hi, n=len(d))
 
+    def gain(self, defaults: Setting) -> Gain | None:
+        """The chosen trial against the trial at `defaults` (`declared_defaults`), paired per recording;
+        None when no trial ran the defaults, it diverged, nothing was chosen, or there is one recording."""
+        chosen = next((t for t in self.trials if t.setting == self.setting), None) if self.setting else None
+        base = next((t for t in self.trials if same_setting(t.setting, defaults)), None)
+        if chosen is None or base is None or not math.isfinite(base.ate) or len(base.per_recording) < 2 or \
+                len(base.per_recording) != len(chosen.per_recording):
+            return None
+        a, b = np.asarray(chosen.per_recording), np.asarray(base.per_recording)  # (n_val,) each
+        d = b - a  # (n_val,)
+        lo, hi = t_interval(float(d.mean()), float(d.std(ddof=1)), len(d))
+        ratio, r_lo, r_hi = fieller_paired(a, b)
+        return Gain(mean=float(d.mean()), lo=lo, hi=hi, ratio=ratio, ratio_lo=r_lo, ratio_hi=r_hi, n=len(d))
+
     def to_dict(self) -> dict[str, Any]:
         return {"setting": self.setting, "space": [t.to_dict() for t in self.space],
                 "trials": [dataclasses.asdict(t) for t in self.trials], "n_train": self.n_train,
@@ -198,6 +228,22 @@ class Tuned:
                    trials=tuple(Trial(**{**t, "per_recording": tuple(t.get("per_recording", ()))})
                                 for t in d["trials"]), n_train=d["n_train"], n_val=d["n_val"],
                    wall_s=d["wall_s"])
+
+
+def same_setting(a: Setting, b: Setting) -> bool:
+    """Two settings of one space are equal (floats to rounding: a grid's 1e-3 is the default 0.001)."""
+    return a.keys() == b.keys() and all(
+        math.isclose(a[k], b[k], rel_tol=1e-9) if isinstance(a[k], float) or isinstance(b[k], float) else a[k] == b[k]
+        for k in a)
+
+
+def declared_defaults(space: tuple[Tunable, ...], spec: DefenseSpec, train: TrainConfig,
+                      defense_cls: type[Defense]) -> Setting:
+    """The value of each key of `space` that the job runs at with `--tune off` (the run's defense
+    settings over the config's defaults; `train.*` from the training config)."""
+    config = defense_cls.config_cls.from_dict(spec.settings)
+    return {t.key: getattr(train, t.key[len("train."):]) if t.key.startswith("train.") else getattr(config, t.key)
+            for t in space}
 
 
 def with_setting(spec: DefenseSpec, train: TrainConfig, setting: Setting,

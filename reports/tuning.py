@@ -12,7 +12,8 @@ from core.results import Row
 from core.schema import TUNING, TUNING_TRIAL, trial_metric
 from reports.markdown import STALE_NOTE, markdown_table, number, row_label
 
-HEAD = ("job", "seed", "chosen", "lead over the runner-up, m [95 %]", "n", "trials: validation ATE, m (lowest first)")
+HEAD = ("job", "seed", "chosen", "lead over the runner-up, m [95 %]", "n", "the declared defaults",
+        "gain over the defaults, m [95 %]", "chosen / defaults [95 %]", "trials: validation ATE, m (lowest first)")
 
 
 def _trials(metrics: dict[str, object]) -> list[tuple[str, float, str]]:
@@ -52,14 +53,27 @@ def tuning_rows(rows: list[Row]) -> list[list[str]]:
             f"{number(lead)} [{number(s.get('lead_lo'))}, {number(s.get('lead_hi'))}]"
         n = s.get("n_public_val")
         body.append([row_label(key[0], key[1]), str(key[2]), str(s.get("tuned", "--")), lead_text,
-                     f"{n:.0f}" if isinstance(n, float) else "--",
-                     "; ".join(_trial_text(*t) for t in trials)])
+                     f"{n:.0f}" if isinstance(n, float) else "--", str(s.get("defaults", "--")),
+                     *_gain_cells(s), "; ".join(_trial_text(*t) for t in trials)])
     return body
+
+
+def _gain_cells(s: dict[str, object]) -> list[str]:
+    """The gain and ratio cells: "--" when no trial ran the defaults (or an older run did not record it)."""
+    gain, ratio = s.get("gain"), s.get("ratio")
+    if not isinstance(gain, float) or not isinstance(ratio, float):
+        return ["--", "--"]
+    ends = (f"[{number(s.get('ratio_lo'))}, {number(s.get('ratio_hi'))}]" if isinstance(s.get("ratio_lo"), float)
+            else "[unbounded]")
+    return [f"{number(gain)} [{number(s.get('gain_lo'))}, {number(s.get('gain_hi'))}]", f"{number(ratio)} {ends}"]
 
 
 INTRO = ("Public-data tuning (docs/defenses.md section 6): every trial's ATE on the n tuning-validation "
          "recordings. The lead is the runner-up's ATE minus the chosen one's, paired per recording; an "
-         "interval that holds 0 means the search could not tell its two best settings apart.")
+         "interval that holds 0 means the search could not tell its two best settings apart. Where a trial "
+         "ran the declared defaults (the setting `--tune off` runs), the gain is the defaults' ATE minus "
+         "the chosen one's, paired the same way, and the ratio the chosen mean ATE over the defaults' "
+         "(Fieller's interval); elsewhere they are --.")
 
 
 def tuning_block(rows: list[Row]) -> str:

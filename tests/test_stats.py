@@ -278,3 +278,22 @@ def test_bootstrap_drops_undefined_resamples_and_refuses_bad_input() -> None:
     assert 0 < lo <= hi <= 1
     with pytest.raises(ValueError):
         bootstrap_interval(lambda idx: 0.0, np.array([]), rng=np.random.default_rng(0))
+
+
+def test_fieller_paired_is_the_set_of_ratios_a_t_test_does_not_reject() -> None:
+    from scipy import stats as sps
+
+    from core.intervals import fieller_paired
+    rng = np.random.default_rng(7)
+    b = rng.uniform(8.0, 16.0, size=9)
+    a = 0.8 * b + rng.normal(0.0, 1.0, size=9)  # paired: a tracks b
+    ratio, lo, hi = fieller_paired(a, b)
+    assert ratio == pytest.approx(a.mean() / b.mean())
+    grid = np.linspace(0.0, 2.0, 200_001)  # the slow way: test every ratio r on a - r b
+    d = a[None, :] - grid[:, None] * b[None, :]  # (R, n)
+    t = d.mean(axis=1) / (d.std(axis=1, ddof=1) / np.sqrt(len(a)))  # (R,)
+    kept = grid[np.abs(t) <= sps.t.ppf(0.975, len(a) - 1)]
+    assert (lo, hi) == pytest.approx((kept.min(), kept.max()), abs=2e-5)
+    assert lo < ratio < hi
+    _, lo, hi = fieller_paired(np.array([1.0, 2.0, 0.5, 1.5]), np.array([1.0, -1.0, 2.0, -1.5]))
+    assert np.isnan(lo) and np.isnan(hi)  # a denominator not told apart from 0: unbounded

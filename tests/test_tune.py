@@ -242,7 +242,55 @@ def test_the_tuning_block_of_the_docs_lists_a_folders_trials_and_says_when_it_is
                           differs=differs)
 
     block = render_block("tuning results/tuning", [folder(())])
-    assert "| dpsgd eps=2 | 1 | lr=2 | 1.00 [" in block and "| 3 | lr=2: 2.00; lr=1: 3.00 |" in block
+    assert "| dpsgd eps=2 | 1 | lr=2 | 1.00 [" in block and "| 3 | -- | -- | -- | lr=2: 2.00; lr=1: 3.00 |" in block
     assert "re-run it" not in block and "re-run it" in render_block("tuning results/tuning", [folder(("tune.mode",))])
     empty = KeptFolder(path="results/tuning/y", config={}, provenance=None, rows=(), differs=())
     assert "No job of these folders ran a search." in render_block("tuning results/tuning", [empty])
+
+
+def test_the_gain_over_the_defaults_is_their_trials_paired_gap_and_ratio() -> None:
+    import statistics
+
+    from scipy import stats
+
+    from core.intervals import fieller_paired
+    from core.results import Row
+    from pipeline.job import tuning_measures
+    from reports.tuning import tuning_block
+    defaults, chosen = (9.0, 12.0, 10.5, 14.0), (7.0, 8.5, 9.0, 10.0)
+    tuned = _tuned((float(np.mean(defaults)), defaults, ""), (float(np.mean(chosen)), chosen, ""),
+                   (math.inf, (), "trial 2 at epoch 1"))
+    gain = tuned.gain({"train.lr": 0.1 * 10})  # 1.0 to rounding: the trial at lr=1 ran the defaults
+    gaps = [d - c for d, c in zip(defaults, chosen, strict=True)]  # the slow way, by hand
+    half = stats.t.ppf(0.975, len(gaps) - 1) * statistics.stdev(gaps) / math.sqrt(len(gaps))
+    assert gain is not None and gain.n == 4
+    assert (gain.mean, gain.lo, gain.hi) == pytest.approx((statistics.mean(gaps), statistics.mean(gaps) - half,
+                                                           statistics.mean(gaps) + half))
+    assert gain.ratio == pytest.approx(sum(chosen) / sum(defaults))
+    assert (gain.ratio, gain.ratio_lo, gain.ratio_hi) == pytest.approx(fieller_paired(np.array(chosen),
+                                                                                      np.array(defaults)))
+    assert gain.ratio_lo < gain.ratio < gain.ratio_hi < 1  # these four recordings say the search gained
+    assert tuned.gain({"train.lr": 5.0}) is None  # no trial ran the defaults
+    assert tuned.gain({"train.lr": 3.0}) is None  # the defaults' trial diverged
+    assert tuned.gain({"max_grad_norm": 1.0}) is None  # another space
+    measures = tuning_measures(tuned, {"train.lr": 1.0})
+    rows = [Row(**m.row(defense="dpsgd", eps_target=1.0, seed=0).to_dict()) for m in measures]
+    tuning = {r.metric: r.value for r in rows if r.component == "tuning"}
+    assert tuning["defaults"] == "lr=1" and tuning["gain"] == pytest.approx(gain.mean)
+    assert tuning["ratio_lo"] == pytest.approx(gain.ratio_lo)
+    line = next(x for x in tuning_block(rows).splitlines() if x.startswith("| dpsgd eps=1 "))
+    assert f"| lr=1 | {gain.mean:.2f} [{gain.lo:.2f}, {gain.hi:.2f}] | {gain.ratio:.2f} [" in line
+    assert "gain" not in {r.metric for r in (m.row(defense="dpsgd", eps_target=1.0, seed=0)
+                                             for m in tuning_measures(tuned))}  # no defaults given: no gain
+
+
+def test_the_declared_defaults_are_what_tune_off_runs() -> None:
+    from pipeline.tune import declared_defaults
+    cfg = build_config("default", {}, [])
+    cls = cfg.run.catalog.defense_cls("dpsgd")
+    space = search_space(cls, "dpsgd", cfg.tune, cfg.train)
+    assert declared_defaults(space, cfg.defense_spec("dpsgd"), cfg.train, cls) == {
+        "train.lr": cfg.train.lr, "max_grad_norm": cls.config_cls().max_grad_norm}
+    moved = build_config("default", {"defense_settings": {"dpsgd": {"max_grad_norm": 16.0}}, "train": {"lr": 0.01}}, [])
+    assert declared_defaults(space, moved.defense_spec("dpsgd"), moved.train, cls) == {
+        "train.lr": 0.01, "max_grad_norm": 16.0}
