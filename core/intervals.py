@@ -84,3 +84,26 @@ def fieller_paired(a: np.ndarray, b: np.ndarray, level: float = 0.95) -> tuple[f
         return ratio, float("nan"), float("nan")
     root = float(np.sqrt(disc))
     return ratio, (qb - root) / qa, (qb + root) / qa
+
+
+def fieller_independent(a: tuple[float, float, int], b: tuple[float, float, int],
+                        level: float = 0.95) -> tuple[float, float, float]:
+    """(mean_a / mean_b, lo, hi) from two independent samples' (mean, sd, n >= 2): Fieller's interval,
+    the ratios r for which Welch's t test does not reject mean_a - r mean_b = 0, with the
+    Welch-Satterthwaite degrees of freedom taken at the point ratio. lo and hi are nan when that set
+    is unbounded (mean_b is not told apart from 0)."""
+    (ma, sa, na), (mb, sb, nb) = a, b
+    va, vb = sa * sa / na, sb * sb / nb
+    ratio = ma / mb if mb != 0 else float("nan")
+    if va + vb == 0:
+        return ratio, ratio, ratio
+    r2vb = ratio * ratio * vb if np.isfinite(ratio) else vb
+    dof = (va + r2vb) ** 2 / (va * va / (na - 1) + r2vb * r2vb / (nb - 1))  # Welch-Satterthwaite at the ratio
+    t2 = float(stats.t.ppf(0.5 + level / 2, dof)) ** 2
+    # (ma - r mb)^2 <= t2 (va + r^2 vb), a quadratic  qa r^2 - 2 qb r + qc <= 0
+    qa, qb, qc = mb * mb - t2 * vb, ma * mb, ma * ma - t2 * va
+    disc = qb * qb - qa * qc
+    if qa <= 0 or disc < 0:
+        return ratio, float("nan"), float("nan")
+    root = float(np.sqrt(disc))
+    return ratio, (qb - root) / qa, (qb + root) / qa

@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 from collections import defaultdict
 
-from core.intervals import t_interval, welch_interval
+from core.intervals import fieller_independent, t_interval, welch_interval
 
 Cell = float | str | None  # a table cell, as reports/table.py builds them
 REFUTED = "violated"
@@ -60,6 +60,13 @@ def difference(a: dict[str, Cell], b: dict[str, Cell], level: float = 0.95) -> t
     """(a - b, lo, hi): the difference of two rows' mean ATE with its Welch t interval (core/intervals.py)."""
     sa, sb = spread(a), spread(b)
     return None if sa is None or sb is None else welch_interval(sa, sb, level=level)
+
+
+def ratio(a: dict[str, Cell], b: dict[str, Cell], level: float = 0.95) -> tuple[float, float, float] | None:
+    """(a / b, lo, hi): the ratio of two rows' mean ATE with Fieller's interval for independent samples
+    (core/intervals.py); lo and hi are nan when it is unbounded."""
+    sa, sb = spread(a), spread(b)
+    return None if sa is None or sb is None else fieller_independent(sa, sb, level=level)
 
 
 def refuted_by(row: dict[str, Cell]) -> list[str]:

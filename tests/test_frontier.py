@@ -176,8 +176,11 @@ def test_a_job_run_tuned_and_with_tune_off_stands_beside_itself_and_the_frontier
     table_lines = [line for line in block.splitlines() if line.startswith("| ")]
     assert table_lines[-1].startswith("| 1.0 | `dpsgd` | off (`--tune off`) | -- | 14.00 [")  # untuned last
     assert "| 1.0 | `dpsgd` | lr=0.01, C=16 | 8 trials, 1 failed, 412 s | 12.00 [" in block
-    assert "- `dpsgd` eps 1: tuned (lr=0.01, C=16) 12.00 m against 14.00 m with `--tune off`, a ratio of 0.86; " \
-           "difference -2.00 m [" in block
+    from core.intervals import fieller_independent
+    _, lo, hi = fieller_independent((12.0, 0.6, 4), (14.0, 0.6, 4))  # both banks: sd 0.6 over 4 models
+    assert 0.6 < lo < 12 / 14 < hi < 1  # so this ratio is told apart from both 0.6 and 1
+    assert "- `dpsgd` eps 1: tuned (lr=0.01, C=16) 12.00 m against 14.00 m with `--tune off`, a ratio of " \
+           f"0.86 [{lo:.2f}, {hi:.2f}]; difference -2.00 m [" in block
     assert "minus `dpsgd` -5.00 m [" in block  # the comparison reads the tuned dpsgd, not the untuned one
     with pytest.raises(InputError, match="is in both"):  # two tuned folders holding one job still clash
         render_block("frontier results/frontier", [tuned, _frontier_folder(path="results/frontier/b", tune="public")])

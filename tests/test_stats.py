@@ -297,3 +297,22 @@ def test_fieller_paired_is_the_set_of_ratios_a_t_test_does_not_reject() -> None:
     assert lo < ratio < hi
     _, lo, hi = fieller_paired(np.array([1.0, 2.0, 0.5, 1.5]), np.array([1.0, -1.0, 2.0, -1.5]))
     assert np.isnan(lo) and np.isnan(hi)  # a denominator not told apart from 0: unbounded
+
+
+def test_fieller_independent_is_the_set_of_ratios_welchs_test_does_not_reject() -> None:
+    from scipy import stats as sps
+
+    from core.intervals import fieller_independent
+    a, b = (12.08, 0.95, 4), (14.13, 0.96, 4)
+    ratio, lo, hi = fieller_independent(a, b)
+    assert ratio == pytest.approx(12.08 / 14.13)
+    va, vb = a[1] ** 2 / a[2], b[1] ** 2 / b[2]
+    r2vb = ratio ** 2 * vb
+    dof = (va + r2vb) ** 2 / (va ** 2 / (a[2] - 1) + r2vb ** 2 / (b[2] - 1))
+    grid = np.linspace(0.0, 2.0, 200_001)  # the slow way: Welch's t of a - r b at every ratio r
+    t = np.abs(a[0] - grid * b[0]) / np.sqrt(va + grid ** 2 * vb)  # (R,)
+    kept = grid[t <= sps.t.ppf(0.975, dof)]
+    assert (lo, hi) == pytest.approx((kept.min(), kept.max()), abs=2e-5)
+    assert lo < ratio < hi
+    _, lo, hi = fieller_independent((1.0, 1.0, 3), (0.5, 2.0, 3))  # mean_b not told apart from 0
+    assert np.isnan(lo) and np.isnan(hi)
