@@ -13,7 +13,7 @@ from pathlib import Path
 
 from core.io import atomic_write_text
 from reports import columns
-from reports.columns import GATES, KINDS, Column, check_catalogue
+from reports.column import GATES, KINDS, Column, check_catalogue
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "columns.md"
 REGENERATE = "python -m reports.glossary"

@@ -12,7 +12,8 @@ from core.errors import ConfigError
 from core.results import Row, read_rows
 from core.schema import MIA_AUC, TRA
 from reports.check import check, make_baseline
-from reports.columns import CATALOGUE, Column, check_catalogue, views
+from reports.column import Column, check_catalogue
+from reports.columns import CATALOGUE, views
 from reports.glossary import DOC, glossary_markdown, write_glossary
 from reports.table import build_table, status_line, to_csv, to_latex, to_markdown
 
