@@ -157,6 +157,8 @@ def job_key(cfg: AuditConfig, name: str, eps: float | None, seed: int) -> str:
     d["run"]["device"] = device_kind(cfg.run.device)  # cuda:0 and cuda:1 compute alike
     d["run"]["plugin_files"] = sorted(f.digest for f in cfg.run.catalog.files)  # their content, not their paths
     d["defense_settings"] = cfg.defense_spec(name).key()
+    if d.get("tune", {}).get("repeats") == 1:  # added later; 1 is what every earlier key computed
+        del d["tune"]["repeats"]
     return content_key([d, name, eps, seed])
 
 

@@ -95,7 +95,8 @@ def tune_job(cfg: AuditConfig, name: str, eps: float | None, seed: int, windows:
     tune_train, tune_val = public_split(job_splits(cfg, windows, seed), cfg.tune.val_frac, rng)
     problem = TuningProblem(model_cfg=cfg.model, train_cfg=cfg.train, spec=cfg.defense_spec(name), eps=eps,
                             delta=cfg.run.delta, seed=seed, device=cfg.run.device, tune_train=tune_train,
-                            tune_val=tune_val, settings=tuple(draw_trials(space, cfg.tune.trials, rng)))
+                            tune_val=tune_val, settings=tuple(draw_trials(space, cfg.tune.trials, rng)),
+                            repeats=cfg.tune.repeats)
     label = f"{name} eps={eps} seed {seed}" if eps is not None else f"{name} seed {seed}"
     status.info("[%s] tuning: %d trials on %d public recordings", label, len(problem.settings), len(tune_train))
     tuned = tune(problem, windows, space=space, cache=cache, backend=backend, workers=cfg.bank.workers)

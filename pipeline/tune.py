@@ -17,7 +17,9 @@ target's training data and makes no choice on the scored recordings. Shadow mode
 among the public recordings: a shadow's data are the attacker's own.
 
 Trials share one training seed (common random numbers: the same initial weights, batches and noise
-draws), so two candidates differ by their values, not by their luck. A trial's model is cached by
+draws), so two candidates differ by their values, not by their luck. With `tune.repeats` R > 1 each
+trial trains R times, repeat r with the r-th training seed (again shared by every trial), and is
+scored by the mean over its repeats; a trial fails when any repeat diverges. A trial's model is cached by
 content like any other (targets/train.py), and the job's tuning result is cached with the job.
 """
 from __future__ import annotations
@@ -58,17 +60,21 @@ Setting = dict[str, Any]  # tunable key -> value of one trial
 class TuneConfig(Config):
     """mode: "public" (tune each job's defense on public recordings first) or "off" (declared defaults).
     trials: the trial budget every defense gets; val_frac: share of the public recordings that score
-    the trials; space: {defense: {tunable key: [values]}}, replacing the declared grid of those keys."""
+    the trials; repeats: how many trainings (training seeds) score each trial; space: {defense:
+    {tunable key: [values]}}, replacing the declared grid of those keys."""
 
     mode: str = "off"
     trials: int = 8
     val_frac: float = 0.25
+    repeats: int = 1  # trainings per trial, each with its own seed (shared by every trial); scores averaged
     space: dict = dataclasses.field(default_factory=dict)
 
     def validate(self) -> None:
         require(self.mode in TUNE_MODES, self, "mode", self.mode, f"one of {TUNE_MODES}")
         require(self.trials >= 1, self, "trials", self.trials, "must be >= 1")
         require(0 < self.val_frac < 1, self, "val_frac", self.val_frac, "must be in (0, 1)")
+        require(type(self.repeats) is int and self.repeats >= 1, self, "repeats", self.repeats,
+                "must be an integer >= 1")
         for name, keys in self.space.items():
             require(isinstance(keys, dict), self, "space", {name: keys}, "map a defense to {key: [values]}")
             for key, values in keys.items():
@@ -133,6 +139,7 @@ class Trial:
     ate: float  # tuning-validation ATE in m; inf when the training diverged
     failed: str = ""  # where it diverged
     per_recording: tuple[float, ...] = ()  # the ATE of each tuning-validation recording, in their order
+    repeat_ates: tuple[float, ...] = ()  # with tune.repeats > 1: each training's validation ATE (their mean is `ate`)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -225,7 +232,8 @@ class Tuned:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Tuned:
         return cls(setting=d["setting"], space=tuple(Tunable.from_dict(t) for t in d["space"]),
-                   trials=tuple(Trial(**{**t, "per_recording": tuple(t.get("per_recording", ()))})
+                   trials=tuple(Trial(**{**t, "per_recording": tuple(t.get("per_recording", ())),
+                                          "repeat_ates": tuple(t.get("repeat_ates", ()))})
                                 for t in d["trials"]), n_train=d["n_train"], n_val=d["n_val"],
                    wall_s=d["wall_s"])
 
@@ -270,18 +278,22 @@ class TuningProblem:
     tune_train: np.ndarray  # recording indices
     tune_val: np.ndarray  # recording indices
     settings: tuple[Setting, ...]
+    repeats: int = 1
 
 
-def _trial_task(context: tuple, i: int) -> tuple[float, str, tuple[float, ...]]:
-    """A backend task: train trial i on tuning-train and score it on tuning-validation."""
+def _trial_task(context: tuple, j: int) -> tuple[float, str, tuple[float, ...]]:
+    """A backend task: train trial j // repeats (its repeat j % repeats) on tuning-train and score it on
+    tuning-validation. Repeat 0 keeps the single-repeat seed and label, so its models stay cached."""
     problem, windows, root = context
+    i, r = divmod(j, problem.repeats)
     spec, train = with_setting(problem.spec, problem.train_cfg, problem.settings[i], problem.spec.defense_cls())
     train_idx = windows.windows_of(problem.tune_train)
+    seed = derive(problem.seed, "tune") if r == 0 else derive(problem.seed, "tune", r)
     try:
         trained = train_model(model_cfg=problem.model_cfg, train_cfg=train, windows=windows, train_idx=train_idx,
                               val_idx=windows.windows_of(problem.tune_val), defense_factory=spec.build,
-                              eps=problem.eps, delta=problem.delta, seed=derive(problem.seed, "tune"),
-                              cache=Cache(root), label=f"tuning trial {i}", device=problem.device)
+                              eps=problem.eps, delta=problem.delta, seed=seed, cache=Cache(root),
+                              label=f"tuning trial {i}" + (f" repeat {r}" if r else ""), device=problem.device)
     except TrainingDiverged as exc:
         return math.inf, exc.where, ()
     assert trained is not None
@@ -293,6 +305,19 @@ def _trial_task(context: tuple, i: int) -> tuple[float, str, tuple[float, ...]]:
     return float(ate), "", tuple(float(r["ate"]) for r in utility["per_recording"]["model"])
 
 
+def _combine(setting: Setting, repeats: list[tuple[float, str, tuple[float, ...]]]) -> Trial:
+    """One trial from its repeats' (ATE, where it diverged, per-recording ATEs): failed when any repeat
+    diverged, else the mean ATE and the per-recording mean over the repeats."""
+    failed = next((f for _, f, _ in repeats if f), "")
+    if failed or len(repeats) == 1:
+        a, f, p = repeats[0] if not failed else (math.inf, failed, ())
+        return Trial(setting=setting, ate=a, failed=f, per_recording=p)
+    per = np.asarray([p for _, _, p in repeats]).mean(axis=0)  # (repeats, n_val) -> (n_val,)
+    ates = tuple(a for a, _, _ in repeats)
+    return Trial(setting=setting, ate=float(np.mean(ates)), per_recording=tuple(float(x) for x in per),
+                 repeat_ates=ates)
+
+
 def tune(problem: TuningProblem, windows: WindowSet, *, space: tuple[Tunable, ...], cache: Cache,
          backend: Backend = LOCAL, workers: int = 1) -> Tuned:
     """Run the problem's trials (backend tasks, one thread each) and pick the lowest validation ATE."""
@@ -302,10 +327,11 @@ def tune(problem: TuningProblem, windows: WindowSet, *, space: tuple[Tunable, ..
                      wall_s=0.0)
     with tempfile.TemporaryDirectory(prefix="tune-") as tmp:
         root = str(cache.root) if cache.root is not None else tmp
-        scores = backend.map(_trial_task, (problem, windows, root), list(range(len(problem.settings))),
+        scores = backend.map(_trial_task, (problem, windows, root),
+                             list(range(len(problem.settings) * problem.repeats)),
                              workers=workers, desc=f"tuning [{problem.spec.name}]")
-    trials = tuple(Trial(setting=s, ate=a, failed=f, per_recording=p)
-                   for s, (a, f, p) in zip(problem.settings, scores, strict=True))
+    trials = tuple(_combine(s, scores[i * problem.repeats:(i + 1) * problem.repeats])
+                   for i, s in enumerate(problem.settings))
     finite = [t for t in trials if math.isfinite(t.ate)]
     best = min(finite, key=lambda t: t.ate).setting if finite else {}  # min keeps the first of equals
     log.info("tuning %s eps=%s: %s", problem.spec.name, problem.eps,

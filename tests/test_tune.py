@@ -294,3 +294,33 @@ def test_the_declared_defaults_are_what_tune_off_runs() -> None:
     moved = build_config("default", {"defense_settings": {"dpsgd": {"max_grad_norm": 16.0}}, "train": {"lr": 0.01}}, [])
     assert declared_defaults(space, moved.defense_spec("dpsgd"), moved.train, cls) == {
         "train.lr": 0.01, "max_grad_norm": 16.0}
+
+
+@pytest.mark.slow  # four smoke trainings: over 10 s
+def test_repeats_average_their_own_training_seeds_and_repeat_zero_is_the_single_run(tmp_path: Path) -> None:
+    """tune.repeats = 2 trains every trial twice: repeat 0 with the single-repeat seed (the same model,
+    from the same cache), repeat 1 with another; the trial's scores are the two runs' means."""
+    space = {"none": {"train.lr": [1e-3, 3e-3]}}
+    cfg1 = smoke_config(trials=2, space=space)
+    cfg2 = smoke_config(trials=2, space=space, repeats=2)
+    windows = smoke_windows(cfg1)
+    one = tune_job(cfg1, "none", None, 0, windows, cache=Cache(tmp_path))
+    two = tune_job(cfg2, "none", None, 0, windows, cache=Cache(tmp_path))
+    for single, double in zip(one.trials, two.trials, strict=True):
+        assert single.setting == double.setting and len(double.repeat_ates) == 2
+        assert double.repeat_ates[0] == single.ate != double.repeat_ates[1]  # repeat 1 is another training
+        assert double.ate == pytest.approx(sum(double.repeat_ates) / 2)
+        assert len(double.per_recording) == len(single.per_recording) == two.n_val
+    assert tune_mod.Tuned.from_dict(two.to_dict()) == two
+    from pipeline.config import job_key
+    assert job_key(cfg1, "none", None, 0) != job_key(cfg2, "none", None, 0)  # the search's cache tells them apart
+
+
+def test_a_trial_fails_when_any_of_its_repeats_diverges() -> None:
+    ok, bad = (2.0, "", (1.0, 3.0)), (math.inf, "tuning trial 0 repeat 1 at epoch 1", ())
+    trial = tune_mod._combine({"train.lr": 1.0}, [ok, bad])
+    assert trial.failed == bad[1] and math.isinf(trial.ate) and trial.per_recording == ()
+    mean = tune_mod._combine({"train.lr": 1.0}, [ok, (4.0, "", (3.0, 5.0))])
+    assert (mean.ate, mean.per_recording, mean.repeat_ates) == (3.0, (2.0, 4.0), (2.0, 4.0))
+    with pytest.raises(Exception, match="repeats"):
+        TuneConfig(repeats=0)
