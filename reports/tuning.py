@@ -8,12 +8,14 @@ from __future__ import annotations
 import math
 from collections import defaultdict
 
+from core.intervals import t_interval
 from core.results import Row
-from core.schema import TUNING, TUNING_TRIAL, trial_metric
+from core.schema import ATE, ATE_SD, TUNING, TUNING_TRIAL, UTILITY_BANK, trial_metric
 from reports.markdown import STALE_NOTE, markdown_table, number, row_label
 
 HEAD = ("job", "seed", "chosen", "lead over the runner-up, m [95 %]", "n", "the declared defaults",
-        "gain over the defaults, m [95 %]", "chosen / defaults [95 %]", "trials: validation ATE, m (lowest first)")
+        "gain over the defaults, m [95 %]", "chosen / defaults [95 %]", "bank ATE at the choice, m [95 %], models",
+        "trials: validation ATE, m (lowest first)")
 
 
 def _trials(metrics: dict[str, object]) -> list[tuple[str, float, str]]:
@@ -38,12 +40,15 @@ def tuning_rows(rows: list[Row]) -> list[list[str]]:
     """One line of cells (`HEAD`) per job that ran a search, in first-seen order; [] when none did."""
     trial: dict[tuple, dict[str, object]] = defaultdict(dict)
     summary: dict[tuple, dict[str, object]] = defaultdict(dict)
+    bank: dict[tuple, dict[str, object]] = defaultdict(dict)
     for r in rows:
         key = (r.defense, r.eps_target, r.seed)
         if r.component == TUNING_TRIAL:
             trial[key][r.metric] = r.value
         elif r.component == TUNING:
             summary[key][r.metric] = r.value
+        elif r.component == UTILITY_BANK:
+            bank[key][r.metric] = r.value
     body = []
     for key in trial:
         s = summary.get(key, {})
@@ -54,7 +59,7 @@ def tuning_rows(rows: list[Row]) -> list[list[str]]:
         n = s.get("n_public_val")
         body.append([row_label(key[0], key[1]), str(key[2]), str(s.get("tuned", "--")), lead_text,
                      f"{n:.0f}" if isinstance(n, float) else "--", str(s.get("defaults", "--")),
-                     *_gain_cells(s), "; ".join(_trial_text(*t) for t in trials)])
+                     *_gain_cells(s), _bank_cell(bank.get(key, {})), "; ".join(_trial_text(*t) for t in trials)])
     return body
 
 
@@ -68,12 +73,25 @@ def _gain_cells(s: dict[str, object]) -> list[str]:
     return [f"{number(gain)} [{number(s.get('gain_lo'))}, {number(s.get('gain_hi'))}]", f"{number(ratio)} {ends}"]
 
 
+def _bank_cell(b: dict[str, object]) -> str:
+    """The job's bank ATE (trained at the chosen setting, scored on the test recordings) with the t
+    interval over its models; "--" without a bank ATE (a diverged bank)."""
+    mean, sd, n = b.get(ATE[1]), b.get(ATE_SD[1]), b.get("n_models")
+    if not isinstance(mean, float):
+        return "--"
+    if not isinstance(sd, float) or not isinstance(n, float) or n < 2:
+        return f"{number(mean)}"
+    lo, hi = t_interval(mean, sd, int(n))
+    return f"{number(mean)} [{number(lo)}, {number(hi)}], {n:.0f}"
+
+
 INTRO = ("Public-data tuning (docs/defenses.md section 6): every trial's ATE on the n tuning-validation "
          "recordings. The lead is the runner-up's ATE minus the chosen one's, paired per recording; an "
          "interval that holds 0 means the search could not tell its two best settings apart. Where a trial "
          "ran the declared defaults (the setting `--tune off` runs), the gain is the defaults' ATE minus "
          "the chosen one's, paired the same way, and the ratio the chosen mean ATE over the defaults' "
-         "(Fieller's interval); elsewhere they are --.")
+         "(Fieller's interval); elsewhere they are --. The bank ATE is what the choice bought on the test "
+         "recordings, which the search never reads: the job's bank, trained at the chosen setting.")
 
 
 def tuning_block(rows: list[Row]) -> str:

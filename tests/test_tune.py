@@ -242,7 +242,8 @@ def test_the_tuning_block_of_the_docs_lists_a_folders_trials_and_says_when_it_is
                           differs=differs)
 
     block = render_block("tuning results/tuning", [folder(())])
-    assert "| dpsgd eps=2 | 1 | lr=2 | 1.00 [" in block and "| 3 | -- | -- | -- | lr=2: 2.00; lr=1: 3.00 |" in block
+    assert "| dpsgd eps=2 | 1 | lr=2 | 1.00 [" in block
+    assert "| 3 | -- | -- | -- | -- | lr=2: 2.00; lr=1: 3.00 |" in block
     assert "re-run it" not in block and "re-run it" in render_block("tuning results/tuning", [folder(("tune.mode",))])
     empty = KeptFolder(path="results/tuning/y", config={}, provenance=None, rows=(), differs=())
     assert "No job of these folders ran a search." in render_block("tuning results/tuning", [empty])
@@ -278,8 +279,12 @@ def test_the_gain_over_the_defaults_is_their_trials_paired_gap_and_ratio() -> No
     tuning = {r.metric: r.value for r in rows if r.component == "tuning"}
     assert tuning["defaults"] == "lr=1" and tuning["gain"] == pytest.approx(gain.mean)
     assert tuning["ratio_lo"] == pytest.approx(gain.ratio_lo)
-    line = next(x for x in tuning_block(rows).splitlines() if x.startswith("| dpsgd eps=1 "))
+    bank = [Row(defense="dpsgd", eps_target=1.0, seed=0, component="utility.bank", metric=m, value=v)
+            for m, v in (("ate", 11.0), ("ate_sd", 2.0), ("n_models", 4.0))]
+    line = next(x for x in tuning_block(rows + bank).splitlines() if x.startswith("| dpsgd eps=1 "))
     assert f"| lr=1 | {gain.mean:.2f} [{gain.lo:.2f}, {gain.hi:.2f}] | {gain.ratio:.2f} [" in line
+    half = stats.t.ppf(0.975, 3) * 2.0 / 2.0  # the bank's t interval over its 4 models, by hand
+    assert f"| 11.00 [{11 - half:.2f}, {11 + half:.2f}], 4 | lr=2: " in line
     assert "gain" not in {r.metric for r in (m.row(defense="dpsgd", eps_target=1.0, seed=0)
                                              for m in tuning_measures(tuned))}  # no defaults given: no gain
 
