@@ -78,12 +78,7 @@ def fieller_paired(a: np.ndarray, b: np.ndarray, level: float = 0.95) -> tuple[f
     ma, mb = float(a.mean()), float(b.mean())
     # (ma - r mb)^2 <= t2 (s_aa - 2 r s_ab + r^2 s_bb), a quadratic  qa r^2 - 2 qb r + qc <= 0
     qa, qb, qc = mb * mb - t2 * cov[1, 1], ma * mb - t2 * cov[0, 1], ma * ma - t2 * cov[0, 0]
-    ratio = ma / mb if mb != 0 else float("nan")
-    disc = qb * qb - qa * qc
-    if qa <= 0 or disc < 0:
-        return ratio, float("nan"), float("nan")
-    root = float(np.sqrt(disc))
-    return ratio, (qb - root) / qa, (qb + root) / qa
+    return _fieller_roots(ma / mb if mb != 0 else float("nan"), qa, qb, qc)
 
 
 def fieller_independent(a: tuple[float, float, int], b: tuple[float, float, int],
@@ -101,7 +96,11 @@ def fieller_independent(a: tuple[float, float, int], b: tuple[float, float, int]
     dof = (va + r2vb) ** 2 / (va * va / (na - 1) + r2vb * r2vb / (nb - 1))  # Welch-Satterthwaite at the ratio
     t2 = float(stats.t.ppf(0.5 + level / 2, dof)) ** 2
     # (ma - r mb)^2 <= t2 (va + r^2 vb), a quadratic  qa r^2 - 2 qb r + qc <= 0
-    qa, qb, qc = mb * mb - t2 * vb, ma * mb, ma * ma - t2 * va
+    return _fieller_roots(ratio, mb * mb - t2 * vb, ma * mb, ma * ma - t2 * va)
+
+
+def _fieller_roots(ratio: float, qa: float, qb: float, qc: float) -> tuple[float, float, float]:
+    """(ratio, lo, hi) where [lo, hi] is {r: qa r^2 - 2 qb r + qc <= 0}; nan ends when unbounded."""
     disc = qb * qb - qa * qc
     if qa <= 0 or disc < 0:
         return ratio, float("nan"), float("nan")

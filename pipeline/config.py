@@ -148,6 +148,11 @@ def jobs(cfg: AuditConfig) -> list[Job]:
     return out
 
 
+# config keys added after caches were keyed, with the value that computes what every earlier key did:
+# at that value a key stays out of `job_key`, so older caches and kept folders stay valid
+ADDED_LATER: dict[tuple[str, str], object] = {("tune", "repeats"): 1}
+
+
 def job_key(cfg: AuditConfig, name: str, eps: float | None, seed: int) -> str:
     """The identity of one row's job: everything that determines its numbers, and nothing else."""
     d = cfg.to_dict()
@@ -157,8 +162,9 @@ def job_key(cfg: AuditConfig, name: str, eps: float | None, seed: int) -> str:
     d["run"]["device"] = device_kind(cfg.run.device)  # cuda:0 and cuda:1 compute alike
     d["run"]["plugin_files"] = sorted(f.digest for f in cfg.run.catalog.files)  # their content, not their paths
     d["defense_settings"] = cfg.defense_spec(name).key()
-    if d.get("tune", {}).get("repeats") == 1:  # added later; 1 is what every earlier key computed
-        del d["tune"]["repeats"]
+    for (section, key), neutral in ADDED_LATER.items():
+        if d.get(section, {}).get(key) == neutral:
+            del d[section][key]
     return content_key([d, name, eps, seed])
 
 

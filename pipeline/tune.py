@@ -206,9 +206,8 @@ class Tuned:
         if len(ranked) < 2 or len(ranked[0].per_recording) < 2 or \
                 len(ranked[0].per_recording) != len(ranked[1].per_recording):
             return None
-        d = np.asarray(ranked[1].per_recording) - np.asarray(ranked[0].per_recording)  # (n_val,)
-        lo, hi = t_interval(float(d.mean()), float(d.std(ddof=1)), len(d))
-        return Lead(mean=float(d.mean()), lo=lo, hi=hi, n=len(d))
+        mean, lo, hi = _paired_gap(ranked[1], ranked[0])
+        return Lead(mean=mean, lo=lo, hi=hi, n=len(ranked[0].per_recording))
 
     def gain(self, defaults: Setting) -> Gain | None:
         """The chosen trial against the trial at `defaults` (`declared_defaults`), paired per recording;
@@ -218,11 +217,9 @@ class Tuned:
         if chosen is None or base is None or not math.isfinite(base.ate) or len(base.per_recording) < 2 or \
                 len(base.per_recording) != len(chosen.per_recording):
             return None
-        a, b = np.asarray(chosen.per_recording), np.asarray(base.per_recording)  # (n_val,) each
-        d = b - a  # (n_val,)
-        lo, hi = t_interval(float(d.mean()), float(d.std(ddof=1)), len(d))
-        ratio, r_lo, r_hi = fieller_paired(a, b)
-        return Gain(mean=float(d.mean()), lo=lo, hi=hi, ratio=ratio, ratio_lo=r_lo, ratio_hi=r_hi, n=len(d))
+        mean, lo, hi = _paired_gap(base, chosen)
+        ratio, r_lo, r_hi = fieller_paired(np.asarray(chosen.per_recording), np.asarray(base.per_recording))
+        return Gain(mean=mean, lo=lo, hi=hi, ratio=ratio, ratio_lo=r_lo, ratio_hi=r_hi, n=len(chosen.per_recording))
 
     def to_dict(self) -> dict[str, Any]:
         return {"setting": self.setting, "space": [t.to_dict() for t in self.space],
@@ -236,6 +233,13 @@ class Tuned:
                                           "repeat_ates": tuple(t.get("repeat_ates", ()))})
                                 for t in d["trials"]), n_train=d["n_train"], n_val=d["n_val"],
                    wall_s=d["wall_s"])
+
+
+def _paired_gap(worse: Trial, better: Trial) -> tuple[float, float, float]:
+    """(mean, lo, hi) of `worse`'s minus `better`'s ATE per tuning-validation recording, t 95 %."""
+    d = np.asarray(worse.per_recording) - np.asarray(better.per_recording)  # (n_val,)
+    lo, hi = t_interval(float(d.mean()), float(d.std(ddof=1)), len(d))
+    return float(d.mean()), lo, hi
 
 
 def same_setting(a: Setting, b: Setting) -> bool:
@@ -309,9 +313,10 @@ def _combine(setting: Setting, repeats: list[tuple[float, str, tuple[float, ...]
     """One trial from its repeats' (ATE, where it diverged, per-recording ATEs): failed when any repeat
     diverged, else the mean ATE and the per-recording mean over the repeats."""
     failed = next((f for _, f, _ in repeats if f), "")
-    if failed or len(repeats) == 1:
-        a, f, p = repeats[0] if not failed else (math.inf, failed, ())
-        return Trial(setting=setting, ate=a, failed=f, per_recording=p)
+    if failed:
+        return Trial(setting=setting, ate=math.inf, failed=failed)
+    if len(repeats) == 1:
+        return Trial(setting=setting, ate=repeats[0][0], per_recording=repeats[0][2])
     per = np.asarray([p for _, _, p in repeats]).mean(axis=0)  # (repeats, n_val) -> (n_val,)
     ates = tuple(a for a, _, _ in repeats)
     return Trial(setting=setting, ate=float(np.mean(ates)), per_recording=tuple(float(x) for x in per),

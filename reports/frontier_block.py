@@ -8,6 +8,8 @@ Drawn from the kept folder's own rows only, like every generated block.
 """
 from __future__ import annotations
 
+import math
+
 from reports.frontier import difference, draws, frontier_sentences, mean_interval, num, ratio, refuted_by
 from reports.markdown import STALE_NOTE, Cell, markdown_table, number
 
@@ -92,7 +94,7 @@ def against_untuned(table: list[dict[str, Cell]], untuned: list[dict[str, Cell]]
             out.append(f"{label}: no ATE to compare (" + ("tuned" if a is None else "`--tune off`") + " row)")
             continue
         d, r = difference(on, off), ratio(on, off)
-        ends = "" if r is None else " [unbounded]" if r[1] != r[1] else f" [{r[1]:.2f}, {r[2]:.2f}]"  # nan: unbounded
+        ends = "" if r is None else " [unbounded]" if math.isnan(r[1]) else f" [{r[1]:.2f}, {r[2]:.2f}]"
         out.append(f"{label}: tuned ({_tuned(on)}) {a:.2f} m against {b:.2f} m with `--tune off`, a ratio of "
                    f"{a / b:.2f}{ends}" + (f"; difference {_diff(d)}" if d else "") + ".")
     return out
