@@ -7,7 +7,7 @@ import dataclasses
 
 from core.config import Config, require
 
-TRAIN_TUNABLE = ("lr",)  # the training settings a defense may declare tunable, as "train.<field>"
+TRAIN_TUNABLE = ("lr", "batch_size")  # the training settings a defense may tune, as "train.<field>"
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -15,7 +15,9 @@ class Tunable(Config):
     """One hyperparameter a defense declares tunable, and the values public-data tuning may try
     (pipeline/tune.py; docs/defenses.md section 6).
 
-    key: a field of the defense's config, or "train.lr" (the training loop's learning rate);
+    key: a field of the defense's config, or "train.lr" / "train.batch_size" (the training loop's
+    learning rate and expected batch size; a DP defense calibrates its noise to the batch it trains
+    with, so a batch-size trial is accounted at its own sampling rate);
     values: the declared grid, in the order the search lists it; label: its short name in the
     table's `tuned` column ("C" for max_grad_norm). Whether each value is in the key's domain is
     checked against the config class it belongs to, when a run is configured.

@@ -1,13 +1,13 @@
 """Public-data tuning: every defense's declared hyperparameters searched the same way, on recordings
 the target never trains on (docs/defenses.md section 6).
 
-A defense declares what may be tuned (`Defense.tunables`: config fields, and `train.lr`) with a grid
-of values each; `tune.space` may replace a grid per run. Every defense gets the same search: the
-whole grid when it has at most `tune.trials` points, else `tune.trials` points drawn from it without
-replacement by a generator of the run seed and the job. Each trial trains one model under the defense
-at the job's eps, with the candidate values, on *public* recordings only and scores it by its ATE on
-other public recordings; the lowest ATE wins (the first in grid order on a tie), and a trial whose
-training diverges is a failed trial.
+A defense declares what may be tuned (`Defense.tunables`: config fields, `train.lr` and
+`train.batch_size`) with a grid of values each; `tune.space` may replace a grid per run. Every
+defense gets the same search: the whole grid when it has at most `tune.trials` points, else
+`tune.trials` points drawn from it without replacement by a generator of the run seed and the job.
+Each trial trains one model under the defense at the job's eps, with the candidate values, on
+*public* recordings only and scores it by its ATE on other public recordings; the lowest ATE wins
+(the first in grid order on a tie), and a trial whose training diverges is a failed trial.
 
 What is public: the pool recordings that the target (model 0 of the job's splits) does not train on,
 split per run seed into tuning-train (most) and tuning-validation (`tune.val_frac`, at least one
@@ -84,7 +84,8 @@ class TuneConfig(Config):
 def search_space(defense_cls: type[Defense], name: str, cfg: TuneConfig, train: TrainConfig) -> tuple[Tunable, ...]:
     """The declared tunables of a defense with `cfg.space[name]` replacing their grids, every value
     checked against the domain of the config it sets; ConfigError naming the key otherwise. A key the
-    defense does not declare may be tuned too, if it is a field of its config (or train.lr)."""
+    defense does not declare may be tuned too, if it is a field of its config (or a train.* key of
+    TRAIN_TUNABLE)."""
     declared = {t.key: t for t in defense_cls.tunables}
     fields = {f.name for f in dataclasses.fields(defense_cls.config_cls)}
     out = dict(declared)

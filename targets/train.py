@@ -78,7 +78,8 @@ class TrainConfig(Config):
 
     def validate(self) -> None:
         require(self.epochs >= 1, self, "epochs", self.epochs, "must be >= 1")
-        require(self.batch_size >= 1, self, "batch_size", self.batch_size, "must be >= 1")
+        require(type(self.batch_size) is int and self.batch_size >= 1, self, "batch_size", self.batch_size,
+                "must be an integer >= 1")
         require(self.lr > 0, self, "lr", self.lr, "must be > 0")
         require(0 <= self.momentum < 1, self, "momentum", self.momentum, "must be in [0, 1)")
         require(0 < self.plateau_factor < 1, self, "plateau_factor", self.plateau_factor, "must be in (0, 1)")

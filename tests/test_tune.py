@@ -21,7 +21,7 @@ from defenses.tunable import Tunable
 from pipeline.config import AuditConfig
 from pipeline.job import job_splits, tune_job, tuned_config
 from pipeline.run import build_config
-from pipeline.tune import TuneConfig, draw_trials, public_split, search_space
+from pipeline.tune import TuneConfig, draw_trials, public_split, search_space, with_setting
 from targets.data.sources import load_recordings
 from targets.data.windows import WindowSet, build_windows
 from targets.train import TrainConfig
@@ -68,6 +68,8 @@ def test_the_search_is_the_grid_or_a_seeded_sample_of_it_in_grid_order() -> None
     ({"dpsgd": {"train.lr": [0.0]}}, "tune.space.dpsgd.train.lr: 0.0 is outside its domain"),
     ({"dpsgd": {"rank": [4]}}, "tune.space.dpsgd.rank: 'dpsgd' has no such setting"),
     ({"dpsgd": {"train.epochs": [2]}}, "tune.space.dpsgd.train.epochs"),
+    ({"dpsgd": {"train.batch_size": [64, 0]}}, "tune.space.dpsgd.train.batch_size: 0 is outside its domain"),
+    ({"dpsgd": {"train.batch_size": [2.5]}}, "tune.space.dpsgd.train.batch_size: 2.5 is outside its domain"),
     ({"nosuch": {"lr": [1]}}, "unknown defense"),
 ])
 def test_a_bad_range_exits_2_naming_the_key(tmp_path: Path, capsys, space: dict, says: str) -> None:
@@ -134,6 +136,26 @@ def test_the_chosen_setting_is_the_lowest_validation_ate_and_runs_the_job(tmp_pa
     assert tuned.label() == f"lr={tuned.setting['train.lr']:g}, C={tuned.setting['max_grad_norm']:g}"
     again = tune_job(cfg, "dpsgd", 1.0, 0, smoke_windows(cfg), cache=Cache(tmp_path))  # cached by content
     assert again == tuned
+
+
+def test_a_batch_size_trial_trains_and_is_accounted_at_its_own_sampling_rate() -> None:
+    """`train.batch_size` reaches the trial's training plan, and a DP defense calibrates its noise to
+    that plan: a larger expected batch is a larger sampling rate over fewer steps, so at one eps it
+    needs a larger noise multiplier, and the accountant gives back the eps the job claims."""
+    from defenses.accounting import epsilon
+    from targets.train import make_plan
+    cfg = build_config("default", {}, [])
+    spec = cfg.defense_spec("dpsgd")
+    sigmas = {}
+    for batch in (64, 256):
+        _, train = with_setting(spec, cfg.train, {"train.batch_size": batch, "max_grad_norm": 4.0}, DEFENSES["dpsgd"])
+        plan = make_plan(train, n_train=4000, eps=1.0, delta=1e-5)
+        defense = spec.build(plan)
+        assert train.batch_size == plan.batch_size == batch and plan.steps == cfg.train.epochs * math.ceil(4000 / batch)
+        assert epsilon(noise_multiplier=defense.sigma, sample_rate=batch / 4000, steps=plan.steps,
+                       delta=1e-5) == pytest.approx(1.0, abs=0.02)
+        sigmas[batch] = defense.sigma
+    assert sigmas[256] > sigmas[64] * 1.2
 
 
 def test_a_diverging_trial_is_a_failed_trial_not_a_crash(tmp_path: Path) -> None:
