@@ -61,7 +61,7 @@ def read_folder(repo: Path, folder: Path, resolve: Resolve) -> KeptFolder:
     if not isinstance(argv, list):
         return not_comparable("its command was not recorded")
     try:
-        kept = config_from_saved(config, folder)
+        kept = config_from_saved(_plugins_here(config, argv, repo), folder)
     except InputError as exc:
         return not_comparable(f"today's code cannot read its config: {exc}")
     try:
@@ -70,6 +70,25 @@ def read_folder(repo: Path, folder: Path, resolve: Resolve) -> KeptFolder:
         return not_comparable(f"today's code refuses its command: {exc}")
     return KeptFolder(path=rel, config=config, provenance=provenance, rows=rows,
                       differs=tuple(settings_differ(kept, today)))
+
+
+def _plugins_here(config: dict, argv: list, repo: Path) -> dict:
+    """config.json records each plug-in file by its absolute path in the checkout the run was made
+    in. Where that checkout is gone (a git worktree, another machine), a file is read at the
+    repository-relative path the command named, if that path ends the recorded one; the comparison
+    itself ignores where plug-in files lay (pipeline/run.py)."""
+    named = [str(argv[i + 1]) for i, a in enumerate(argv[:-1]) if a == "--plugin"]
+    recorded = (config.get("run") or {}).get("plugins") or []
+
+    def here(path: str) -> str:
+        if Path(path).exists():
+            return path
+        tails = [q for q in named if not Path(q).is_absolute() and path.endswith("/" + q.lstrip("./"))]
+        return str(repo / tails[0]) if tails and (repo / tails[0]).is_file() else path
+
+    if not isinstance(recorded, list) or not all(isinstance(p, str) for p in recorded):
+        return config  # malformed: config_from_saved names it
+    return {**config, "run": {**config["run"], "plugins": [here(p) for p in recorded]}}
 
 
 def _order(rows: list) -> list:

@@ -63,6 +63,7 @@ def test_every_generated_file_is_current() -> None:
 
 def _copy_repo_texts(tmp_path: Path) -> Path:
     shutil.copytree(ROOT / "results", tmp_path / "results")
+    shutil.copytree(ROOT / "tests" / "plugins", tmp_path / "tests" / "plugins")  # what kept plug-in runs load
     (tmp_path / "docs").mkdir()
     for doc in ("README.md", "docs/findings.md", "docs/columns.md"):
         shutil.copy(ROOT / doc, tmp_path / doc)
@@ -190,3 +191,24 @@ def test_a_command_todays_cli_refuses_makes_a_folder_not_comparable(tmp_path: Pa
     index = render_all(repo, run_audit.resolve_command)[repo / "results" / "README.md"]
     line = next(x for x in index.splitlines() if "`default-grid/none`" in x)
     assert "not comparable (today's code refuses its command: flags this version does not know: --no-such-flag)" in line
+
+
+def test_a_folder_made_in_another_checkout_reads_its_plugins_at_the_paths_its_command_named(tmp_path: Path) -> None:
+    """config.json holds each plug-in's absolute path where the run was made. A checkout that is
+    gone no longer makes the folder not comparable: a file is read at the repository-relative path
+    the command named, but only when that path ends the recorded one."""
+    repo = _copy_repo_texts(tmp_path)
+    cfg_path = repo / "results" / "zoo" / "config.json"
+    cfg = json.loads(cfg_path.read_text())
+    named = [p.split("/tests/", 1)[1] for p in cfg["run"]["plugins"]]
+    cfg["run"]["plugins"] = [f"/gone/checkout/tests/{p}" for p in named]
+    cfg_path.write_text(json.dumps(cfg))
+
+    def zoo_line() -> str:
+        index = render_all(repo, run_audit.resolve_command)[repo / "results" / "README.md"]
+        return next(x for x in index.splitlines() if x.startswith("| `zoo` |"))
+
+    assert "not comparable" not in zoo_line() and ("| current |" in zoo_line() or "older settings" in zoo_line())
+    cfg["run"]["plugins"][0] = "/gone/checkout/elsewhere/data_noise.py"  # no named path ends it
+    cfg_path.write_text(json.dumps(cfg))
+    assert "not comparable (today's code cannot read its config" in zoo_line()
