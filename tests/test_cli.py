@@ -246,3 +246,43 @@ def test_every_defense_runs_on_smoke(tmp_path: Path, defense: str) -> None:
     assert row["verdict_step"] in (proven if row["guarantee"] == "(eps,delta)-DP" else {"violated"})
     assert float(row["eps_lb_step_max"]) > float(row["eps_step_claimed"]) > 0
     assert float(row["eps_lb_step"]) >= 0 and float(row["eps_lb_onerun"]) >= 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("phase", ["bank", "tuning"])
+def test_sigterm_stops_a_run_with_its_workers_and_writes_no_results(tmp_path: Path, phase: str) -> None:
+    """SIGTERM (what `timeout` and schedulers send) unwinds like Ctrl-C: the run exits 130 within
+    seconds, says how to resume, leaves no worker process behind and no results, and keeps the
+    models its workers had already cached."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    extra = ["--defense", "none"] if phase == "bank" else ["--defense", "dpsgd", "--eps", "1", "--tune", "public"]
+    out, cache = tmp_path / "run", tmp_path / "cache"
+    proc = subprocess.Popen([sys.executable, str(Path(run_audit.__file__)), "--profile", "smoke", "--quiet", *extra,
+                             "--out", str(out), "--cache", str(cache)], start_new_session=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 300
+        while not list(cache.rglob("*.pt")) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)  # until a worker has cached a model: the pool is up and busy
+        assert proc.poll() is None, proc.stdout.read().decode()[-2000:]
+        proc.send_signal(signal.SIGTERM)
+        text = proc.communicate(timeout=60)[0].decode()
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130 and "re-run the same command to resume" in text, text[-2000:]
+    left = subprocess.run(["ps", "-o", "pid=,stat=,args=", "-g", str(proc.pid)], capture_output=True, text=True)
+    for _ in range(50):  # a terminated worker (or multiprocessing's resource tracker) may take a moment
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.2)
+    else:
+        pytest.fail(f"processes of the run left 10 s after it exited:\n{left.stdout}")
+    assert not (out / "results.jsonl").exists() and list(cache.rglob("*.pt"))
