@@ -19,6 +19,7 @@ from core.results import read_rows
 from defenses import BUILTIN
 from pipeline.config import AuditConfig
 from pipeline.run import config_from_saved, settings_differ
+from reports.ablation import ablation_block
 from reports.audit_block import audit_block
 from reports.cost import cost_block
 from reports.frontier_block import frontier_block
@@ -133,21 +134,26 @@ def render_block(spec: str, folders: list[KeptFolder]) -> str:
     ceiling, power and verdict of the audits, reports/audit_block.py), `frontier FOLDER [ref=NAME]`
     (ATE with its interval against the claimed and audited eps, and NAME's ATE against each other
     defense's, reports/frontier_block.py), `cost FOLDER` (each job's phase times, folder by folder,
-    reports/cost.py: the same job may be in several folders there) or `tuning FOLDER` (every trial of
-    every job's public-data search, reports/tuning.py)."""
+    reports/cost.py: the same job may be in several folders there), `tuning FOLDER` (every trial of
+    every job's public-data search, reports/tuning.py) or `ablation FOLDER` (its folders as steps
+    that switch a defense's parts on one by one, each beside the step before, reports/ablation.py:
+    the same job is in several folders there too)."""
     parts = spec.split()
     kinds = {"headline": (2, 3), "grid": (2, 3), "zoo": (2,), "audits": (2,), "frontier": (2, 3), "cost": (2,),
-             "tuning": (2,)}
+             "tuning": (2,), "ablation": (2,)}
     if not parts or parts[0] not in kinds or len(parts) not in kinds[parts[0]]:
         raise InputError(f"generated block {spec!r}: expected 'headline FOLDER [eps=E]', 'grid FOLDER', "
-                         "'zoo FOLDER', 'audits FOLDER', 'frontier FOLDER [ref=NAME]', 'cost FOLDER' or "
-                         "'tuning FOLDER'")
+                         "'zoo FOLDER', 'audits FOLDER', 'frontier FOLDER [ref=NAME]', 'cost FOLDER', "
+                         "'tuning FOLDER' or 'ablation FOLDER'")
     source = parts[1].rstrip("/")
     chosen = [f for f in folders if f.path == source or f.path.startswith(source + "/")]
     if not chosen:
         raise InputError(f"generated block {spec!r}: no kept run folder under {source}")
     if parts[0] == "cost":  # times of one job made twice (before and after a change) stand side by side
         return cost_block(chosen, source)
+    if parts[0] == "ablation":  # one job at other settings, step by step
+        return ablation_block([(f, build_table(_order(list(f.rows)))) for f in chosen], source,
+                              stale=any(not f.current for f in chosen))
     if parts[0] == "frontier":  # a job tuned and the same job with --tune off stand side by side
         return _frontier(spec, parts, chosen, source)
     _refuse_shared_jobs(spec, chosen)
