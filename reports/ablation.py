@@ -1,15 +1,16 @@
 """What each part of a defense costs: kept run folders that switch its parts on one at a time, each
 beside the one before it (docs/findings.md, the `ablation FOLDER` generated block).
 
-The folders under FOLDER are the steps, in the order of their paths (name them `1-...`, `2-...`);
-each holds the same job at other settings, so unlike the other blocks one job may be in several of
-them. A step shows what its command set, its claimed eps, the share of per-example rows its clipping
-shortened, and its bank ATE with Student's t interval over the bank's models. The change from the
-step before (the latest earlier step that holds the same job) is the difference of the two banks'
-mean ATE with its Welch interval (reports/frontier.py), which treats the banks' models as
-independent draws. Banks trained on the same splits (same run seed and data) have positively
-correlated errors, so a paired interval would usually be narrower: the Welch interval is the
-cautious one.
+The folders under FOLDER are the steps, in the order of their paths (name them `1-...`, `2-...`).
+Each holds one job, or the same jobs at other settings, so unlike the other blocks one job may be in
+several folders. A step shows what its command set, its claimed eps, the share of per-example rows
+its clipping shortened, and its bank ATE with Student's t interval over the bank's models. The
+change from the step before (the step just before when both hold one job, whatever its defense, so
+that `none` -> `dpsgd` is a step; else the latest earlier step that holds the same job) is the
+difference of the two banks' mean ATE with its Welch interval (reports/frontier.py), which treats
+the banks' models as independent draws. Banks trained on the same splits (same run seed and data)
+have positively correlated errors, so a paired interval would usually be narrower: the Welch
+interval is the cautious one.
 """
 from __future__ import annotations
 
@@ -64,17 +65,21 @@ def _job(row: dict[str, Cell]) -> tuple[str, float | None]:
 
 def ablation_block(steps: list[tuple[KeptFolder, list[dict[str, Cell]]]], source: str, *, stale: bool) -> str:
     """The generated block: one line per job of each step folder (its table rows), in path order."""
-    body, before = [], {}  # (defense, eps) -> its row in the latest step that held it
+    body, before, last = [], {}, []  # before: (defense, eps) -> its row in the latest step that held it
     for k, (folder, table) in enumerate(steps, start=1):
         for row in table:
+            # a step of one job follows a step of one job whatever the defense (none -> dpsgd is a step too)
+            prior = last[0] if len(last) == 1 and len(table) == 1 else before.get(_job(row))
             frac = num(row.get("clipped_frac"))
             body.append([str(k), f"`{folder.path}`", command_settings((folder.provenance or {}).get("argv")),
                          row_label(*_job(row)), _eps(row), "--" if frac is None else f"{100 * frac:.0f} %",
-                         _ate(row), number(num(row.get("ate_n")), 0), _change(row, before.get(_job(row)))])
+                         _ate(row), number(num(row.get("ate_n")), 0), _change(row, prior)])
         before.update({_job(r): r for r in table})
+        last = table
     lines = [f"From the kept folders under `{source}` (how each was made: its NOTES.md), one step each, in order. "
              "Bank ATE: the mean over the bank's models with Student's t 95 % interval; the change from the step "
-             "before (the latest that holds the job): the difference of the two means with Welch's 95 % "
+             "before (the step just before; where steps hold several jobs, the latest that holds the same one): "
+             "the difference of the two means with Welch's 95 % "
              "interval, which treats the two banks as independent (cautious where they share their splits). "
              "Rows clipped: the share of per-example gradient rows that clipping shortened.", ""]
     if stale:

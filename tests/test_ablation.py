@@ -34,7 +34,9 @@ def test_the_command_shows_what_it_runs_not_where_it_writes() -> None:
 
 
 def test_each_step_is_beside_the_one_before_with_welch_and_t_intervals() -> None:
-    steps = [(_folder("results/abl/1-a", ["--defense", "none"]), [_row(6.0, 1.0, 4, clipped_frac=0.0)]),
+    # step 1 is another job (none): a step of one job still follows a step of one job
+    steps = [(_folder("results/abl/1-a", ["--defense", "none"]),
+              [_row(6.0, 1.0, 4, clipped_frac=0.0, defense="none", eps_target=None)]),
              (_folder("results/abl/2-b", ["--defense", "dpsgd"]),
               [_row(9.0, 2.0, 5, clipped_frac=1.0, eps_claimed=math.inf)]),
              (_folder("results/abl/3-c", ["--defense", "dpsgd"]), [_row(12.0, None, 4, eps_claimed=1.0)])]
@@ -48,7 +50,7 @@ def test_each_step_is_beside_the_one_before_with_welch_and_t_intervals() -> None
     assert cells[1][8] == f"{3.0:+.2f} [{3 - w:+.2f}, {3 + w:+.2f}]"
     assert cells[1][4] == "none (no noise)" and cells[1][5] == "100 %" and cells[0][5] == "0 %"
     assert cells[2][6] == "12.00" and cells[2][8] == "--"  # no sd: no interval, no change
-    assert [c[0] for c in cells] == ["1", "2", "3"]
+    assert [c[0] for c in cells] == ["1", "2", "3"] and [c[3] for c in cells] == ["none", "dpsgd eps=1", "dpsgd eps=1"]
 
 
 def test_the_block_renders_from_folders_that_share_a_job(tmp_path: Path) -> None:
