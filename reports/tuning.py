@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 from collections import defaultdict
 
-from core.intervals import t_interval
+from core.intervals import t_interval, welch_interval
 from core.results import Row
 from core.schema import ATE, ATE_SD, TUNING, TUNING_TRIAL, UTILITY_BANK, trial_metric
 from reports.markdown import STALE_NOTE, markdown_table, number, row_label
@@ -94,10 +94,53 @@ INTRO = ("Public-data tuning (docs/defenses.md section 6): every trial's ATE on 
          "recordings, which the search never reads: the job's bank, trained at the chosen setting.")
 
 
+TREND_INTRO = ("Where one defense was searched at several eps (per seed), its bank ATE at the highest eps "
+               "against the lowest, with Welch's 95 % interval, and the gap in units of the larger of the two "
+               "banks' sds over their models:")
+
+
+def _bank_spread(b: dict[str, object]) -> tuple[float, float, int] | None:
+    """(mean, sd, models) of a job's bank ATE; None without two models and a finite sd."""
+    mean, sd, n = (b.get(k) for k in (ATE[1], ATE_SD[1], "n_models"))
+    if not all(isinstance(v, float) and math.isfinite(v) for v in (mean, sd, n)) or float(n) < 2:
+        return None
+    return float(mean), float(sd), int(n)
+
+
+def eps_trend_lines(rows: list[Row]) -> list[str]:
+    """For each (defense, seed) searched at two or more eps with a bank at each: the bank ATE at its
+    highest eps minus that at its lowest (Welch), and that gap over the larger bank sd."""
+    searched = {(r.defense, r.eps_target, r.seed) for r in rows if r.component == TUNING_TRIAL}
+    bank: dict[tuple, dict[str, object]] = defaultdict(dict)
+    for r in rows:
+        if r.component == UTILITY_BANK and (r.defense, r.eps_target, r.seed) in searched:
+            bank[(r.defense, r.eps_target, r.seed)][r.metric] = r.value
+    by_defense: dict[tuple, dict[float, tuple[float, float, int]]] = defaultdict(dict)
+    for (defense, eps, seed), b in bank.items():
+        spread = _bank_spread(b)
+        if eps is not None and spread is not None:
+            by_defense[(defense, seed)][eps] = spread
+    lines = []
+    for (defense, seed), at in by_defense.items():
+        if len(at) < 2:
+            continue
+        low, high = min(at), max(at)
+        d, lo, hi = welch_interval(at[high], at[low])
+        sd = max(at[high][1], at[low][1])
+        how = "a fall" if d < 0 else "a rise"
+        units = f"{abs(d) / sd:.2f} times" if sd > 0 else "an unbounded multiple of"
+        lines.append(f"- `{defense}` (seed {seed}): bank ATE at eps {high:g} minus eps {low:g}: {d:+.2f} m "
+                     f"[{lo:+.2f}, {hi:+.2f}], {how} of {units} the larger bank sd ({sd:.2f} m; "
+                     f"{at[high][2]} and {at[low][2]} models).")
+    return lines
+
+
 def tuning_block(rows: list[Row]) -> str:
     """table.md's section, or "" when no row holds a search trial."""
     body = tuning_rows(rows)
-    return f"\n{INTRO}\n\n" + markdown_table(HEAD, body) if body else ""
+    trend = eps_trend_lines(rows)
+    tail = "\n" + TREND_INTRO + "\n\n" + "\n".join(trend) + "\n" if trend else ""
+    return f"\n{INTRO}\n\n" + markdown_table(HEAD, body) + tail if body else ""
 
 
 def tuning_doc_block(rows: list[Row], source: str, *, stale: bool) -> str:
@@ -105,6 +148,8 @@ def tuning_doc_block(rows: list[Row], source: str, *, stale: bool) -> str:
     body = tuning_rows(rows)
     lines = [f"From the kept folders under `{source}` (how each was made: its NOTES.md). {INTRO}", ""]
     lines += [markdown_table(HEAD, body).rstrip("\n")] if body else ["No job of these folders ran a search."]
+    trend = eps_trend_lines(rows)
+    lines += ["", TREND_INTRO, "", *trend] if trend else []
     if stale:
         lines += ["", STALE_NOTE]
     return "\n".join(lines) + "\n"
