@@ -1,5 +1,6 @@
 """table.md's tuning section: every trial of every job's public-data search (pipeline/tune.py), with
-the chosen setting's lead over the runner-up and its interval, so a reader sees how sure each choice is.
+the chosen setting's lead over the runner-up and its interval, so a reader sees how sure each choice is,
+and, for a defense searched at several eps, how its bank ATE at the highest eps compares with the lowest.
 
 It reads the `tuning.trial` rows of results.jsonl (core/schema.py); a run without tuning gets no section.
 """
