@@ -77,13 +77,13 @@ def _gain_cells(s: dict[str, object]) -> list[str]:
 def _bank_cell(b: dict[str, object]) -> str:
     """The job's bank ATE (trained at the chosen setting, scored on the test recordings) with the t
     interval over its models; "--" without a bank ATE (a diverged bank)."""
-    mean, sd, n = b.get(ATE[1]), b.get(ATE_SD[1]), b.get("n_models")
+    mean, spread = b.get(ATE[1]), _bank_spread(b)
     if not isinstance(mean, float):
         return "--"
-    if not isinstance(sd, float) or not isinstance(n, float) or n < 2:
+    if spread is None:
         return f"{number(mean)}"
-    lo, hi = t_interval(mean, sd, int(n))
-    return f"{number(mean)} [{number(lo)}, {number(hi)}], {n:.0f}"
+    lo, hi = t_interval(*spread)
+    return f"{number(mean)} [{number(lo)}, {number(hi)}], {spread[2]}"
 
 
 INTRO = ("Public-data tuning (docs/defenses.md section 6): every trial's ATE on the n tuning-validation "
